@@ -1,0 +1,502 @@
+"""
+# Persistent Monitoring
+
+```python
+from compass_sb3.envs import persistent_monitoring_v0
+
+env = persistent_monitoring_v0.parallel_env(n_nodes=200, n_agents=3, n_targets=8, render_mode="rgb_array")
+observations, infos = env.reset(seed=0)
+```
+
+| | |
+|---|---|
+| Actions | Discrete, masked (`action_mask`) |
+| Parallel API | Yes |
+| Agents | `agent_0` ... `agent_{M-1}` |
+| Action space | `Discrete(A)`, `A = min(K - 1, 2 k)` |
+| Observation space | `Dict` (below) |
+| State | `Box(4 N + 2 M + 1)` |
+
+M agents on a k-nearest-neighbour graph of K nodes in the unit square keep a belief over N moving targets (the
+COMPASS paper, Section III). Each target has its own Gaussian process over (x, y, t); every agent's detections and
+misses are broadcast, so one belief serves the whole team.
+
+## Time model
+Agents move at unit speed along edges; targets at `target_speed` times that speed. One action step moves every
+agent to a neighbour of its node; the step lasts as long as the longest of these moves, and agents that arrive
+earlier wait at their new node until it ends. Targets move, and the observations of the step are stamped, at the
+end of the step. There is no "stay" action (the paper's action set is the neighbour set).
+
+## Sensing and belief
+An agent detects a target within `sensing_radius` of its node. With `detection_position="target"` (default, as the
+authors' code) a detection is recorded as y = 1 at the target's position and a miss as y = 0 at the agent's node;
+with `"agent"` (the paper's literal wording) both are recorded at the agent's node. Rows older than `2 *
+time_length_scale` are forgotten. GP: Matérn nu = 1.5, length scales (`space_length_scale`, `space_length_scale`,
+`time_length_scale`), prior variance 1, jitter 1e-6.
+
+## Observations (per agent, a Dict)
+- `node_history` (K, H', 4N + 1): pooled history (`history` frames, pooled by `pool_stride`, H' = history /
+  pool_stride, newest last) of per node: GP mean of each target at t, GP std at t, mean at t + horizon, std at
+  t + horizon, agent presence (1 where an agent stands).
+- `history_mask` (H',) int8: 1 where the pooled slot holds data.
+- `node_graph` (K, 35): node coordinates, 32-dimensional Laplacian eigenvector encoding (times sqrt(K)),
+  shortest-path distance to the nearest agent (clipped at 1).
+- `agent_node` (1,): this agent's node; `neighbors` (A,): its neighbours, nearest first, padded with its own node;
+  `action_mask` (A,) int8.
+- `state` (4N + 2M + 1,) float32, for a centralized critic: true target positions, true target velocities,
+  all agents' coordinates, remaining budget as a fraction.
+
+`node_history` and `node_graph` are float16 by default (`obs_dtype="float32"` on request).
+
+## Rewards
+One team reward, the same for every agent: `R = w_info * IG - w_cov * CP - w_path * PP` (paper, Section IV-B).
+IG: the reduction of GP variance that this step's observations bring, summed over targets, averaged over nodes.
+CP: for each agent, one minus the mean variance (over targets) at its node before the step's observations, averaged
+over agents (observing where the belief is already certain is redundant). PP: the distance travelled by all agents.
+The three terms are in every step's `info` (`info_gain`, `coverage_penalty`, `path_penalty`); the weights default to
+the paper's end-of-curriculum values (rho = 1: 1.5, 0.4, 0.1), and a training curriculum recombines the terms.
+
+## Episode end
+After `budget` action steps. Persistent monitoring has no terminal state, so this is a *truncation*
+(`truncations[agent] = True`, `terminations[agent] = False`) and a learner should bootstrap from the last state.
+The last step's `info` holds `episode_metrics` (Avg Unc, JSD, RMSE, Min/Avg Visits); with `track_metrics=True`
+every step's info also holds that step's `metrics`, and the episode values average over all steps. Without it the
+grid metrics of `episode_metrics` come from the final step alone (`metric_steps` says how many steps they average).
+
+## Arguments
+See :class:`PersistentMonitoringEnv`.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import EzPickle, seeding
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from compass_sb3.envs.belief import TargetBeliefs
+from compass_sb3.envs.graph import LAPLACIAN_ENCODING_DIM, Graph, max_degree, sample_knn_graph
+from compass_sb3.envs.history import PooledHistory
+from compass_sb3.envs.metrics import belief_metrics, metric_grid
+from compass_sb3.envs.rendering import Scene, draw, map_grid
+from compass_sb3.envs.targets import TargetRoutes
+
+# The paper's reward weights at the end of its curriculum (rho = 1): alpha_info, alpha_cov, alpha_path.
+PAPER_FINAL_REWARD_WEIGHTS = (1.5, 0.4, 0.1)
+# The window keeps rows younger than this many temporal length scales (SPEC: about two, as the authors' code).
+WINDOW_LENGTH_SCALES = 2.0
+# Shortest-path distances to the nearest agent are clipped here (about the side of the square).
+AGENT_DISTANCE_CLIP = 1.0
+GP_JITTER = 1e-6
+DETECTION_POSITIONS = ("target", "agent")
+OBS_DTYPES = {"float16": np.float16, "float32": np.float32}
+
+
+def env(**kwargs: Any):
+    """The AEC version of the environment (PettingZoo's ``parallel_to_aec``)."""
+    return parallel_to_aec(parallel_env(**kwargs))
+
+
+def parallel_env(**kwargs: Any) -> PersistentMonitoringEnv:
+    """The parallel environment; keywords as :class:`PersistentMonitoringEnv`."""
+    return PersistentMonitoringEnv(**kwargs)
+
+
+raw_env = parallel_env
+
+
+def _require(name: str, value: Any, ok: bool, allowed: str) -> None:
+    if not ok:
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and np.isfinite(
+        value
+    )
+
+
+class PersistentMonitoringEnv(ParallelEnv, EzPickle):
+    """Cooperative persistent monitoring of moving targets on a k-NN graph (see the module docstring).
+
+    :param n_nodes: K, nodes sampled uniformly in the unit square (paper: 200)
+    :param k_neighbors: k of the k-NN graph (paper: 10); graphs are resampled until connected
+    :param n_agents: M, number of agents (paper: 3)
+    :param n_targets: N, number of targets (paper: 8)
+    :param sensing_radius: r_sense, detection radius around an agent's node (paper: 0.1)
+    :param target_speed: target speed as a fraction of the agents' speed (paper: 0.6)
+    :param budget: B, action steps per agent per episode (paper: 30)
+    :param history: H, frames kept in each node's feature history (ours: 8)
+    :param pool_stride: s, frames averaged into one pooled history slot; must divide ``history`` (ours: 2)
+    :param horizon: delta, how far ahead (time units) the second GP prediction looks (ours: 0.2)
+    :param reward_weights: (w_info, w_cov, w_path) of the team reward (paper's final weights: 1.5, 0.4, 0.1)
+    :param detection_position: where a detection is recorded, "target" (authors' code) or "agent" (paper's text)
+    :param space_length_scale: spatial length scale of the GP kernel (authors' code: 0.1)
+    :param time_length_scale: temporal length scale of the GP kernel, time units (ours: 0.4)
+    :param obs_dtype: dtype of the node tensors, "float16" or "float32"
+    :param track_metrics: compute the grid metrics at every step (evaluation), not only at the last one
+    :param render_mode: None, "human" or "rgb_array"
+    :param render_target: target whose GP std the picture shows; None shows the mean std over all targets
+    """
+
+    metadata = {
+        "name": "persistent_monitoring_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 4,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        n_nodes: int = 200,
+        k_neighbors: int = 10,
+        n_agents: int = 3,
+        n_targets: int = 8,
+        sensing_radius: float = 0.1,
+        target_speed: float = 0.6,
+        budget: int = 30,
+        history: int = 8,
+        pool_stride: int = 2,
+        horizon: float = 0.2,
+        reward_weights: tuple[float, float, float] = PAPER_FINAL_REWARD_WEIGHTS,
+        detection_position: str = "target",
+        space_length_scale: float = 0.1,
+        time_length_scale: float = 0.4,
+        obs_dtype: str = "float16",
+        track_metrics: bool = False,
+        render_mode: str | None = None,
+        render_target: int | None = None,
+    ) -> None:
+        EzPickle.__init__(
+            self, n_nodes=n_nodes, k_neighbors=k_neighbors, n_agents=n_agents, n_targets=n_targets,
+            sensing_radius=sensing_radius, target_speed=target_speed, budget=budget, history=history,
+            pool_stride=pool_stride, horizon=horizon, reward_weights=reward_weights,
+            detection_position=detection_position, space_length_scale=space_length_scale,
+            time_length_scale=time_length_scale, obs_dtype=obs_dtype, track_metrics=track_metrics,
+            render_mode=render_mode, render_target=render_target,
+        )  # fmt: skip
+        _require("n_nodes", n_nodes, _is_int(n_nodes) and n_nodes >= 3, "an integer >= 3")
+        _require("k_neighbors", k_neighbors, _is_int(k_neighbors) and 1 <= k_neighbors < n_nodes,
+                 f"an integer in [1, n_nodes - 1] = [1, {n_nodes - 1}]")  # fmt: skip
+        _require("n_agents", n_agents, _is_int(n_agents) and 1 <= n_agents <= n_nodes,
+                 f"an integer in [1, n_nodes] = [1, {n_nodes}]")  # fmt: skip
+        _require("n_targets", n_targets, _is_int(n_targets) and n_targets >= 1, "an integer >= 1")
+        _require("sensing_radius", sensing_radius, _is_real(sensing_radius) and sensing_radius > 0, "a number > 0")
+        _require("target_speed", target_speed, _is_real(target_speed) and target_speed >= 0, "a number >= 0")
+        _require("budget", budget, _is_int(budget) and budget >= 1, "an integer >= 1")
+        _require("history", history, _is_int(history) and history >= 1, "an integer >= 1")
+        _require("pool_stride", pool_stride, _is_int(pool_stride) and pool_stride >= 1 and history % pool_stride == 0,
+                 f"an integer >= 1 that divides history ({history})")  # fmt: skip
+        _require("horizon", horizon, _is_real(horizon) and horizon >= 0, "a number >= 0")
+        _require("reward_weights", reward_weights,
+                 len(reward_weights) == 3 and all(_is_real(w) and w >= 0 for w in reward_weights),
+                 "three numbers >= 0 (w_info, w_cov, w_path)")  # fmt: skip
+        _require("detection_position", detection_position, detection_position in DETECTION_POSITIONS,
+                 f"one of {DETECTION_POSITIONS}")  # fmt: skip
+        _require("space_length_scale", space_length_scale, _is_real(space_length_scale) and space_length_scale > 0,
+                 "a number > 0")  # fmt: skip
+        _require("time_length_scale", time_length_scale, _is_real(time_length_scale) and time_length_scale > 0,
+                 "a number > 0")  # fmt: skip
+        _require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
+        _require("render_mode", render_mode, render_mode is None or render_mode in self.metadata["render_modes"],
+                 f"None or one of {self.metadata['render_modes']}")  # fmt: skip
+        _require("render_target", render_target,
+                 render_target is None or (_is_int(render_target) and 0 <= render_target < n_targets),
+                 f"None or an integer in [0, n_targets - 1] = [0, {n_targets - 1}]")  # fmt: skip
+
+        self.n_nodes = n_nodes
+        self.k_neighbors = k_neighbors
+        self.n_agents = n_agents
+        self.n_targets = n_targets
+        self.sensing_radius = float(sensing_radius)
+        self.target_speed = float(target_speed)
+        self.budget = budget
+        self.history = history
+        self.pool_stride = pool_stride
+        self.horizon = float(horizon)
+        self.reward_weights = tuple(float(w) for w in reward_weights)
+        self.detection_position = detection_position
+        self.space_length_scale = float(space_length_scale)
+        self.time_length_scale = float(time_length_scale)
+        self.obs_dtype = obs_dtype
+        self.track_metrics = track_metrics
+        self.render_mode = render_mode
+        self.render_target = render_target
+
+        self.possible_agents = [f"agent_{m}" for m in range(n_agents)]
+        self.agents: list[str] = []
+        self.n_actions = max_degree(n_nodes, k_neighbors)
+        self.n_node_features = 4 * n_targets + 1
+        self.n_graph_features = 2 + LAPLACIAN_ENCODING_DIM + 1
+        self.state_size = 4 * n_targets + 2 * n_agents + 1
+        self._build_spaces()
+        self._belief = TargetBeliefs(
+            n_targets, self.space_length_scale, self.time_length_scale,
+            window=WINDOW_LENGTH_SCALES * self.time_length_scale, jitter=GP_JITTER,
+        )  # fmt: skip
+        self._history = PooledHistory(history, pool_stride, (n_nodes, self.n_node_features))
+        self._metric_grid = metric_grid()
+        self._np_random: np.random.Generator | None = None
+        self._figure = None
+
+    # ----------------------------------------------------------------------------------------------- spaces
+    def _build_spaces(self) -> None:
+        dtype = OBS_DTYPES[self.obs_dtype]
+        n_slots = self.history // self.pool_stride
+        self._observation_space = spaces.Dict(
+            {
+                "node_history": spaces.Box(-np.inf, np.inf, (self.n_nodes, n_slots, self.n_node_features), dtype),
+                "history_mask": spaces.Box(0, 1, (n_slots,), np.int8),
+                "node_graph": spaces.Box(-np.inf, np.inf, (self.n_nodes, self.n_graph_features), dtype),
+                "agent_node": spaces.Box(0, self.n_nodes - 1, (1,), np.int64),
+                "neighbors": spaces.Box(0, self.n_nodes - 1, (self.n_actions,), np.int64),
+                "action_mask": spaces.Box(0, 1, (self.n_actions,), np.int8),
+                "state": spaces.Box(-np.inf, np.inf, (self.state_size,), np.float32),
+            }
+        )
+        self._action_space = spaces.Discrete(self.n_actions)
+        self.state_space = spaces.Box(-np.inf, np.inf, (self.state_size,), np.float32)
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as PettingZoo asks
+    def observation_space(self, agent: str) -> gymnasium.Space:
+        return self._observation_space
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def action_space(self, agent: str) -> gymnasium.Space:
+        return self._action_space
+
+    # ------------------------------------------------------------------------------------------------- API
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None or self._np_random is None:
+            self._np_random, _ = seeding.np_random(seed)
+        rng = self._np_random
+        self.agents = self.possible_agents[:]
+        self.graph: Graph = sample_knn_graph(rng, self.n_nodes, self.k_neighbors)
+        self.routes = TargetRoutes(rng, self.n_targets, self.target_speed, self.budget * self.graph.max_edge_length)
+        self.agent_nodes = rng.choice(self.n_nodes, self.n_agents, replace=False)
+        self.time = 0.0
+        self.steps = 0
+        self.trajectories = [[int(v)] for v in self.agent_nodes]
+        self.visits = np.zeros(self.n_targets, dtype=np.int64)
+        self._metric_sums = dict.fromkeys(("avg_unc", "jsd", "rmse"), 0.0)
+        self._metric_steps = 0
+        self._belief.reset()
+        self._belief.set_query_points(self.graph.positions)
+        self._history.reset()
+        self._record_observations()
+        self._update_features(*self._belief.predict_at_query_points([self.time, self.time + self.horizon]))
+        infos = {agent: {} for agent in self.agents}
+        if self.track_metrics:
+            metrics = self._accumulate_metrics()
+            for info in infos.values():
+                info["metrics"] = dict(metrics)
+        if self.render_mode == "human":
+            self.render()
+        return self._observations(), infos
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        moves = self._validated_moves(actions)
+        destinations = self.graph.neighbors[self.agent_nodes, moves]
+        move_lengths = self.graph.edge_lengths[self.agent_nodes, moves]
+
+        self.agent_nodes = destinations
+        self.time += float(move_lengths.max())  # agents move at unit speed; the step ends when the last arrives
+        self.steps += 1
+        for path, node in zip(self.trajectories, destinations):
+            path.append(int(node))
+
+        belief = self._belief
+        belief.forget_before(self.time - belief.window)
+        _, var_before = belief.predict_at_query_points([self.time])
+        self._record_observations()
+        mean, var = belief.predict_at_query_points([self.time, self.time + self.horizon])
+        self._update_features(mean, var)
+
+        info_gain = float((var_before - var[:, : self.n_nodes]).sum(0).mean())
+        coverage_penalty = float((1.0 - var_before[:, destinations].mean(0)).mean())
+        path_penalty = float(move_lengths.sum())
+        w_info, w_cov, w_path = self.reward_weights
+        reward = w_info * info_gain - w_cov * coverage_penalty - w_path * path_penalty
+        step_info = {"info_gain": info_gain, "coverage_penalty": coverage_penalty, "path_penalty": path_penalty}
+        if self.track_metrics:
+            step_info["metrics"] = self._accumulate_metrics()
+
+        truncated = self.steps >= self.budget
+        if truncated:
+            step_info["episode_metrics"] = self.episode_metrics()
+        observations = self._observations()
+        rewards = {agent: reward for agent in self.agents}
+        terminations = {agent: False for agent in self.agents}
+        truncations = {agent: truncated for agent in self.agents}
+        infos = {agent: {key: (dict(v) if isinstance(v, dict) else v) for key, v in step_info.items()}
+                 for agent in self.agents}  # fmt: skip
+        if truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        """The centralized state: true target positions and velocities, agent coordinates, remaining budget."""
+        return self._state
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode; set render_mode at construction")
+            return None
+        scene = self._scene()
+        if self.render_mode == "rgb_array":
+            return draw(scene)
+        import matplotlib.pyplot as plt
+
+        if self._figure is None:
+            self._figure = plt.figure(figsize=(6, 6))
+        draw(scene, self._figure)
+        plt.pause(1.0 / self.metadata["render_fps"])
+        return None
+
+    def close(self) -> None:
+        if self._figure is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._figure)
+            self._figure = None
+
+    # --------------------------------------------------------------------------------------------- metrics
+    def current_metrics(self) -> dict[str, float]:
+        """Avg Unc, JSD and RMSE of the belief now (40 x 40 grid), and the visits counted so far."""
+        mean, var = self._belief.predict(self._metric_grid, self.time)
+        metrics = belief_metrics(self._metric_grid, self.routes.positions(self.time), mean, np.sqrt(var))
+        return {**metrics, **self._visit_metrics()}
+
+    def episode_metrics(self) -> dict[str, float]:
+        """Grid metrics averaged over the steps they were computed at (all with ``track_metrics``), and visits."""
+        if self.track_metrics:
+            averages = {key: total / self._metric_steps for key, total in self._metric_sums.items()}
+            return {**averages, **self._visit_metrics(), "metric_steps": self._metric_steps}
+        return {**self.current_metrics(), "metric_steps": 1}
+
+    def _accumulate_metrics(self) -> dict[str, float]:
+        metrics = self.current_metrics()
+        for key in self._metric_sums:
+            self._metric_sums[key] += metrics[key]
+        self._metric_steps += 1
+        return metrics
+
+    def _visit_metrics(self) -> dict[str, float]:
+        return {"min_visits": float(self.visits.min()), "avg_visits": float(self.visits.mean())}
+
+    # ------------------------------------------------------------------------------------------- internals
+    def _validated_moves(self, actions: dict[str, Any]) -> np.ndarray:
+        missing = [agent for agent in self.agents if agent not in actions]
+        unknown = [agent for agent in actions if agent not in self.agents]
+        if missing or unknown:
+            raise ValueError(f"actions must name every live agent once: missing {missing}, unknown {unknown}")
+        moves = np.empty(self.n_agents, dtype=np.int64)
+        for m, agent in enumerate(self.agents):
+            action = np.asarray(actions[agent])
+            if action.size != 1 or action.dtype.kind not in "iu":
+                raise ValueError(f"action of {agent} must be one integer, got {actions[agent]!r}")
+            a = int(action)
+            node = self.agent_nodes[m]
+            if not (0 <= a < self.n_actions) or not self.graph.neighbor_mask[node, a]:
+                valid = np.flatnonzero(self.graph.neighbor_mask[node]).tolist()
+                raise ValueError(f"action {a} of {agent} is not a valid move from node {node}; valid actions: {valid}")
+            moves[m] = a
+        return moves
+
+    def _record_observations(self) -> None:
+        """Sense every target from every agent's node and add the team's shared observations to the belief."""
+        agent_xy = self.graph.positions[self.agent_nodes]
+        target_xy = self.routes.positions(self.time)
+        detected = np.linalg.norm(agent_xy[:, None] - target_xy[None], axis=-1) <= self.sensing_radius  # (M, N)
+        self.visits += detected.any(0)
+        # Agents sharing a node make one observation (duplicate GP inputs would make the kernel singular).
+        _, first = np.unique(self.agent_nodes, return_index=True)
+        node_xy, node_detected = agent_xy[first], detected[first]
+        stamps = np.full((len(first), 1), self.time)
+        if self.detection_position == "agent":
+            rows = np.hstack([node_xy, stamps])
+            values = node_detected.T.astype(float)
+            member = np.ones_like(values, dtype=bool)
+        else:
+            seen = np.flatnonzero(detected.any(0))
+            miss_rows = np.hstack([node_xy, stamps])
+            hit_rows = np.hstack([target_xy[seen], np.full((len(seen), 1), self.time)])
+            rows = np.vstack([miss_rows, hit_rows])
+            member = np.zeros((self.n_targets, len(rows)), dtype=bool)
+            member[:, : len(first)] = ~node_detected.T
+            member[seen, len(first) + np.arange(len(seen))] = True
+            values = np.zeros(member.shape)
+            values[seen, len(first) + np.arange(len(seen))] = 1.0
+        self._belief.add(rows, values, member)
+
+    def _update_features(self, mean: np.ndarray, var: np.ndarray) -> None:
+        """Push this step's node features to the history and refresh the per-step observation parts."""
+        k = self.n_nodes
+        std = np.sqrt(var)
+        presence = np.zeros(k)
+        presence[self.agent_nodes] = 1.0
+        frame = np.concatenate([mean[:, :k].T, std[:, :k].T, mean[:, k:].T, std[:, k:].T, presence[:, None]], axis=1)
+        self._history.push(frame)
+        dtype = OBS_DTYPES[self.obs_dtype]
+        pooled, mask = self._history.pooled()
+        self._node_history = np.ascontiguousarray(pooled.transpose(1, 0, 2), dtype=dtype)
+        self._history_mask = mask
+        nearest_agent = np.minimum(self.graph.distances[self.agent_nodes].min(0), AGENT_DISTANCE_CLIP)
+        self._node_graph = np.concatenate(
+            [self.graph.positions, self.graph.laplacian_encoding, nearest_agent[:, None]], axis=1
+        ).astype(dtype)
+        self._state = np.concatenate(
+            [
+                self.routes.positions(self.time).ravel(),
+                self.routes.velocities(self.time).ravel(),
+                self.graph.positions[self.agent_nodes].ravel(),
+                [1.0 - self.steps / self.budget],
+            ]
+        ).astype(np.float32)
+
+    def _observations(self) -> dict[str, dict[str, np.ndarray]]:
+        neighbors = self.graph.neighbors[self.agent_nodes]
+        masks = self.graph.neighbor_mask[self.agent_nodes].astype(np.int8)
+        return {
+            agent: {
+                "node_history": self._node_history,
+                "history_mask": self._history_mask,
+                "node_graph": self._node_graph,
+                "agent_node": np.array([self.agent_nodes[m]], dtype=np.int64),
+                "neighbors": neighbors[m].astype(np.int64),
+                "action_mask": masks[m],
+                "state": self._state,
+            }
+            for m, agent in enumerate(self.agents)
+        }
+
+    def _scene(self) -> Scene:
+        grid = map_grid()
+        _, var = self._belief.predict(grid, self.time)
+        std = np.sqrt(var)
+        shown = std.mean(0) if self.render_target is None else std[self.render_target]
+        resolution = int(round(np.sqrt(len(grid))))
+        which = "mean over targets" if self.render_target is None else f"target {self.render_target}"
+        return Scene(
+            positions=self.graph.positions,
+            neighbors=self.graph.neighbors,
+            neighbor_mask=self.graph.neighbor_mask,
+            trajectories=self.trajectories,
+            target_positions=self.routes.positions(self.time),
+            uncertainty=shown.reshape(resolution, resolution),
+            sensing_radius=self.sensing_radius,
+            title=f"step {self.steps}/{self.budget}, t = {self.time:.2f}, GP std ({which})",
+        )

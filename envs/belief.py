@@ -118,8 +118,13 @@ class TargetBeliefs:
             p_cross = self.precision @ cross
             schur_inv = np.linalg.inv(new_block - cross.transpose(0, 2, 1) @ p_cross)
             top_right = -p_cross @ schur_inv
-            top_left = self.precision - top_right @ p_cross.transpose(0, 2, 1)
-            self.precision = np.block([[top_left, top_right], [top_right.transpose(0, 2, 1), schur_inv]])
+            n = self.n_rows
+            precision = np.empty((self.n_targets, n + len(rows), n + len(rows)))
+            precision[:, :n, :n] = self.precision - top_right @ p_cross.transpose(0, 2, 1)
+            precision[:, :n, n:] = top_right
+            precision[:, n:, :n] = top_right.transpose(0, 2, 1)
+            precision[:, n:, n:] = schur_inv
+            self.precision = precision
         self.rows = np.concatenate([self.rows, rows])
         self.values = np.concatenate([self.values, np.where(member, values, 0.0)], axis=1)
         self.member = np.concatenate([self.member, member], axis=1)
@@ -183,8 +188,11 @@ class TargetBeliefs:
         mean = self.alpha @ cross
         if not return_var:
             return mean, None
+        n_targets, n = self.n_targets, self.n_rows
         masked_precision = self.precision * (self.member[:, :, None] & self.member[:, None, :])
-        var = 1.0 - np.einsum("aq,jaq->jq", cross, masked_precision @ cross)
+        # The cross-covariance is shared by all targets, so one (N n, n) x (n, Q) product serves them all.
+        weighted = (masked_precision.reshape(n_targets * n, n) @ cross).reshape(n_targets, n, -1)
+        var = 1.0 - np.einsum("jaq,aq->jq", weighted, cross)
         return mean, np.maximum(var, 0.0)
 
     def predict_at_query_points(self, times, return_var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:

@@ -83,25 +83,26 @@ def sample_knn_graph(rng: np.random.Generator, n_nodes: int, k_neighbors: int) -
         adjacency = np.zeros((n_nodes, n_nodes), dtype=bool)
         adjacency[np.repeat(np.arange(n_nodes), k_neighbors), nearest[:, 1:].ravel()] = True
         adjacency |= adjacency.T
-        degree = adjacency.sum(1)
-        if degree.max() > cap:
+        if adjacency.sum(1).max() > cap:
             continue
-        lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
-        weights = csr_matrix(np.where(adjacency, lengths, 0.0))
+        rows, cols = np.nonzero(adjacency)
+        lengths = np.linalg.norm(positions[rows] - positions[cols], axis=1)
+        weights = csr_matrix((lengths, (rows, cols)), shape=(n_nodes, n_nodes))
         if connected_components(weights, directed=False)[0] != 1:
             continue
-        return _build_graph(positions, adjacency, lengths, shortest_path(weights, method="D", directed=False), cap)
+        distances = shortest_path(weights, method="D", directed=False)
+        return _build_graph(positions, adjacency, distances, cap)
     raise RuntimeError(
         f"no connected graph with maximum degree <= {cap} in {MAX_GRAPH_TRIES} samples "
         f"(n_nodes={n_nodes}, k_neighbors={k_neighbors})"
     )
 
 
-def _build_graph(
-    positions: np.ndarray, adjacency: np.ndarray, lengths: np.ndarray, distances: np.ndarray, cap: int
-) -> Graph:
+def _build_graph(positions: np.ndarray, adjacency: np.ndarray, distances: np.ndarray, cap: int) -> Graph:
     n_nodes = len(positions)
-    order = np.argsort(np.where(adjacency, lengths, np.inf), axis=1, kind="stable")[:, :cap]
+    # Along an edge the shortest path is the edge itself (Euclidean weights), so ``distances`` holds edge lengths.
+    lengths = np.where(adjacency, distances, np.inf)
+    order = np.argsort(lengths, axis=1, kind="stable")[:, :cap]
     neighbor_mask = np.take_along_axis(adjacency, order, axis=1)
     own = np.broadcast_to(np.arange(n_nodes)[:, None], order.shape)
     neighbors = np.where(neighbor_mask, order, own)

@@ -1,25 +1,43 @@
-"""A fixed-length buffer of per-node feature frames, average-pooled over time for the observation."""
+"""Per-node feature history, average-pooled over time with stride ``s`` for the observation.
+
+Frames are pooled in non-overlapping groups of ``stride`` consecutive steps counted from the start of the episode
+(average pooling with kernel = stride = s). The newest group is the running average of the frames pushed into it
+so far, so the pooled history covers between ``length - stride + 1`` and ``length`` frames. Completed groups never
+change, so each step converts only the newest group to the observation dtype.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
+# Magnitudes below float16's smallest normal number are flushed to zero before the cast: numpy converts values
+# that become float16 subnormals about 20 times slower than normal ones (measured), and they carry no information.
+FLOAT16_TINY = np.float32(2.0**-14)
+
+
+def to_dtype(array: np.ndarray, dtype: type) -> np.ndarray:
+    """``array`` cast to ``dtype``, with float16 subnormals flushed to zero."""
+    if dtype is np.float16:
+        array = np.where(np.abs(array) < FLOAT16_TINY, np.float32(0.0), array.astype(np.float32, copy=False))
+    return array.astype(dtype)
+
 
 class PooledHistory:
-    """The last ``length`` frames, pooled in groups of ``stride`` consecutive frames, newest group last.
+    """The pooled history of ``length // stride`` groups of per-node frames, newest group last.
 
-    A group averages only the frames that have been pushed; groups with none are reported as empty by the mask,
-    so that the network can ignore history that does not exist yet (the start of an episode).
-
-    :param length: number of frames kept (H)
-    :param stride: frames per pooled group (s); must divide ``length``
-    :param frame_shape: shape of one frame, e.g. (K, F)
+    :param length: H, frames covered by a full history; ``stride`` must divide it
+    :param stride: s, frames averaged into one group
+    :param n_nodes: K, nodes per frame
+    :param n_features: F, features per node
+    :param dtype: dtype of the pooled groups (the observation's)
     """
 
-    def __init__(self, length: int, stride: int, frame_shape: tuple[int, ...]) -> None:
+    def __init__(self, length: int, stride: int, n_nodes: int, n_features: int, dtype: type = np.float32) -> None:
         self.length = length
         self.stride = stride
-        self.frames = np.zeros((length, *frame_shape), dtype=np.float32)
+        self.dtype = dtype
+        self.groups = np.zeros((n_nodes, length // stride, n_features), dtype=dtype)
+        self._group_sum = np.zeros((n_nodes, n_features), dtype=np.float32)
         self.reset()
 
     @property
@@ -27,20 +45,23 @@ class PooledHistory:
         return self.length // self.stride
 
     def reset(self) -> None:
-        self.frames[:] = 0.0
-        self.count = 0
+        self.groups[:] = 0
+        self._group_sum[:] = 0.0
+        self._in_group = 0
+        self.n_filled = 0
 
     def push(self, frame: np.ndarray) -> None:
-        """Append the newest frame, dropping the oldest when full."""
-        self.frames[:-1] = self.frames[1:]
-        self.frames[-1] = frame
-        self.count = min(self.count + 1, self.length)
+        """Add the newest frame (K, F)."""
+        if self._in_group == self.stride or self.n_filled == 0:
+            self.groups[:, :-1] = self.groups[:, 1:]
+            self._group_sum[:] = 0.0
+            self._in_group = 0
+            self.n_filled = min(self.n_filled + 1, self.n_groups)
+        self._group_sum += frame
+        self._in_group += 1
+        self.groups[:, -1] = to_dtype(self._group_sum / self._in_group, self.dtype)
 
     def pooled(self) -> tuple[np.ndarray, np.ndarray]:
-        """Pooled frames (H', *frame_shape) and the mask (H',) int8 of groups that hold at least one frame."""
-        filled = (np.arange(self.length) >= self.length - self.count).reshape(self.n_groups, self.stride)
-        grouped = self.frames.reshape(self.n_groups, self.stride, *self.frames.shape[1:])
-        counts = filled.sum(1)
-        weights = filled / np.maximum(counts, 1)[:, None]
-        pooled = np.einsum("gs,gs...->g...", weights.astype(np.float32), grouped)
-        return pooled, (counts > 0).astype(np.int8)
+        """A copy of the groups (K, H', F) and the mask (H',) int8 of groups that hold at least one frame."""
+        mask = (np.arange(self.n_groups) >= self.n_groups - self.n_filled).astype(np.int8)
+        return self.groups.copy(), mask

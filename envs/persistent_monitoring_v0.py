@@ -81,7 +81,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from compass_sb3.envs.belief import TargetBeliefs
 from compass_sb3.envs.graph import LAPLACIAN_ENCODING_DIM, Graph, max_degree, sample_knn_graph
-from compass_sb3.envs.history import PooledHistory
+from compass_sb3.envs.history import PooledHistory, to_dtype
 from compass_sb3.envs.metrics import belief_metrics, metric_grid
 from compass_sb3.envs.rendering import Scene, draw, map_grid
 from compass_sb3.envs.targets import TargetRoutes
@@ -243,7 +243,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             n_targets, self.space_length_scale, self.time_length_scale,
             window=WINDOW_LENGTH_SCALES * self.time_length_scale, jitter=GP_JITTER,
         )  # fmt: skip
-        self._history = PooledHistory(history, pool_stride, (n_nodes, self.n_node_features))
+        self._history = PooledHistory(history, pool_stride, n_nodes, self.n_node_features, OBS_DTYPES[obs_dtype])
         self._metric_grid = metric_grid()
         self._np_random: np.random.Generator | None = None
         self._figure = None
@@ -289,6 +289,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.visits = np.zeros(self.n_targets, dtype=np.int64)
         self._metric_sums = dict.fromkeys(("avg_unc", "jsd", "rmse"), 0.0)
         self._metric_steps = 0
+        static = np.concatenate([self.graph.positions, self.graph.laplacian_encoding, np.zeros((self.n_nodes, 1))], 1)
+        self._static_node_graph = to_dtype(static, OBS_DTYPES[self.obs_dtype])
         self._belief.reset()
         self._belief.set_query_points(self.graph.positions)
         self._history.reset()
@@ -450,14 +452,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         presence[self.agent_nodes] = 1.0
         frame = np.concatenate([mean[:, :k].T, std[:, :k].T, mean[:, k:].T, std[:, k:].T, presence[:, None]], axis=1)
         self._history.push(frame)
-        dtype = OBS_DTYPES[self.obs_dtype]
-        pooled, mask = self._history.pooled()
-        self._node_history = np.ascontiguousarray(pooled.transpose(1, 0, 2), dtype=dtype)
-        self._history_mask = mask
+        self._node_history, self._history_mask = self._history.pooled()
         nearest_agent = np.minimum(self.graph.distances[self.agent_nodes].min(0), AGENT_DISTANCE_CLIP)
-        self._node_graph = np.concatenate(
-            [self.graph.positions, self.graph.laplacian_encoding, nearest_agent[:, None]], axis=1
-        ).astype(dtype)
+        self._node_graph = self._static_node_graph.copy()
+        self._node_graph[:, -1] = nearest_agent
         self._state = np.concatenate(
             [
                 self.routes.positions(self.time).ravel(),

@@ -51,13 +51,14 @@ class TargetRoutes:
     @staticmethod
     def _route_table(rng: np.random.Generator, length: float) -> np.ndarray:
         """Positions every ``ARC_STEP`` of arc length along a fresh random route of at least ``length``."""
-        waypoints = [rng.uniform(WAYPOINT_MARGIN, 1 - WAYPOINT_MARGIN, 2) for _ in range(4)]
+        # Waypoints are drawn in batches (the mean gap between uniform points in the square is about 0.5).
+        waypoints = rng.uniform(WAYPOINT_MARGIN, 1 - WAYPOINT_MARGIN, (4 + int(length / 0.3), 2))
         while True:
-            curve = _catmull_rom(np.array(waypoints))
+            curve = _catmull_rom(waypoints)
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
             if arc[-1] >= length:
                 break
-            waypoints.append(rng.uniform(WAYPOINT_MARGIN, 1 - WAYPOINT_MARGIN, 2))
+            waypoints = np.vstack([waypoints, rng.uniform(WAYPOINT_MARGIN, 1 - WAYPOINT_MARGIN, (8, 2))])
         grid = np.arange(0.0, arc[-1], ARC_STEP)
         table = np.stack([np.interp(grid, arc, curve[:, 0]), np.interp(grid, arc, curve[:, 1])], axis=1)
         return np.clip(table, 0.0, 1.0)

@@ -69,7 +69,6 @@ See :class:`PersistentMonitoringEnv`.
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import gymnasium
@@ -120,8 +119,8 @@ def _is_int(value: Any) -> bool:
 
 
 def _is_real(value: Any) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and np.isfinite(
-        value
+    return (
+        isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and np.isfinite(value)
     )
 
 
@@ -266,11 +265,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._action_space = spaces.Discrete(self.n_actions)
         self.state_space = spaces.Box(-np.inf, np.inf, (self.state_size,), np.float32)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as PettingZoo asks
     def observation_space(self, agent: str) -> gymnasium.Space:
+        # All agents share one space object; PettingZoo asks for the same object on every call.
         return self._observation_space
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
     def action_space(self, agent: str) -> gymnasium.Space:
         return self._action_space
 
@@ -315,7 +313,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.agent_nodes = destinations
         self.time += float(move_lengths.max())  # agents move at unit speed; the step ends when the last arrives
         self.steps += 1
-        for path, node in zip(self.trajectories, destinations):
+        for path, node in zip(self.trajectories, destinations, strict=True):
             path.append(int(node))
 
         belief = self._belief

@@ -73,8 +73,7 @@ def draw(scene: Scene, figure=None) -> np.ndarray:
         ax.plot(*xy.T, "-", color=colour, linewidth=1.6, zorder=3)
         ax.add_patch(Circle(xy[-1], scene.sensing_radius, fill=False, color=colour, linewidth=1.2, zorder=3))
         ax.scatter(*xy[-1], s=60, color=colour, edgecolors="black", zorder=4, label=f"agent {m}")
-    ax.scatter(*scene.target_positions.T, marker="*", s=140, c="yellow", edgecolors="black", zorder=5,
-               label="targets")
+    ax.scatter(*scene.target_positions.T, marker="*", s=140, c="yellow", edgecolors="black", zorder=5, label="targets")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_xticks([])

@@ -57,11 +57,12 @@ def draw(scene: Scene, figure=None) -> np.ndarray:
         fig = Figure(figsize=(6, 6), dpi=100)
         FigureCanvasAgg(fig)
     fig.clear()
-    ax = fig.add_axes((0.02, 0.02, 0.96, 0.92))
+    ax = fig.add_axes((0.02, 0.02, 0.84, 0.9))
+    colorbar_ax = fig.add_axes((0.88, 0.1, 0.03, 0.74))
     image = ax.imshow(
         scene.uncertainty, origin="lower", extent=(0, 1, 0, 1), cmap="viridis", vmin=0.0, vmax=1.0, alpha=0.85
     )
-    fig.colorbar(image, ax=ax, fraction=0.04, pad=0.01, label="GP std")
+    fig.colorbar(image, cax=colorbar_ax, label="GP std")
     ends = scene.neighbors[scene.neighbor_mask]
     starts = np.repeat(np.arange(len(scene.positions)), scene.neighbor_mask.sum(1))
     edges = np.stack([scene.positions[starts], scene.positions[ends]], axis=1)

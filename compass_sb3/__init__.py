@@ -1,0 +1,7 @@
+"""compass_sb3: COMPASS cooperative multi-agent persistent monitoring as a Stable-Baselines3 plugin."""
+
+from compass_sb3.vec_env import CompassVecEnv, make_vec_env
+
+__version__ = "0.1.0"
+
+__all__ = ["CompassVecEnv", "make_vec_env", "__version__"]

@@ -1,0 +1,216 @@
+"""A per-agent Stable-Baselines3 ``VecEnv`` over copies of a PettingZoo ParallelEnv, built from SuperSuit's vectors.
+
+Each env copy becomes ``M`` SB3 "envs", one per agent: agent ``j`` of env copy ``e`` sits at index ``e * M + j``.
+The copies are stepped by SuperSuit's ``MarkovVectorEnv`` (agents to vector) inside ``ConcatVecEnv`` (one process)
+or ``ProcConcatVec`` (``num_cpus`` worker processes). :class:`CompassVecEnv` is the thin SB3 adapter on top, and it
+fixes what SuperSuit 3.11's own ``concat_vec_envs_v1`` + ``SB3VecEnvWrapper`` get wrong (SPEC section 5):
+
+- **distinct copies**: SuperSuit cloudpickles one env instance; here every copy is built by its own constructor.
+- **distinct seeds**: ``seed(s)`` makes the next ``reset()`` seed copy ``e`` with ``s + e`` (SB3's convention), with
+  ``num_cpus`` 0 or > 1 alike (SuperSuit's processes would reuse seeds: process ``p`` adds ``p``, then its copies
+  add their local index).
+- **truncation**: an episode that ends by truncation sets ``info["TimeLimit.truncated"] = True`` so that SB3
+  bootstraps the value of the last state (SuperSuit never sets it).
+- **info dicts**: one fresh dict per index (SuperSuit's processes return one shared empty dict for many indices).
+- **reset infos**: ``reset_infos`` holds one flat dict per index (SuperSuit's processes nest them per process).
+- **render_mode** and ``get_attr``/``set_attr``/``env_method``: answered here (in one process they reach the
+  PettingZoo env of each index; across processes only ``render_mode`` can be answered).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+from supersuit.vector import ConcatVecEnv, MarkovVectorEnv, ProcConcatVec
+
+from compass_sb3.envs import persistent_monitoring_v0
+
+ParallelEnvFactory = Callable[[], ParallelEnv]
+
+
+class _SeededMarkovVectorEnv(MarkovVectorEnv):
+    """SuperSuit's agents-to-vector wrapper of one env copy, seeded with ``base seed + copy index``.
+
+    ``seed_offset`` undoes what the SuperSuit layers above add to the seed on their way down, so that the copy gets
+    ``base + index`` whatever process it lives in.
+    """
+
+    def __init__(self, par_env: ParallelEnv, seed_offset: int) -> None:
+        super().__init__(par_env)
+        self.seed_offset = seed_offset
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        return super().reset(seed=None if seed is None else seed + self.seed_offset, options=options)
+
+
+class _CopyFactory:
+    """Builds one env copy (picklable, so that it can travel to a worker process)."""
+
+    def __init__(self, env_fn: ParallelEnvFactory, seed_offset: int, single_thread: bool) -> None:
+        self.env_fn = env_fn
+        self.seed_offset = seed_offset
+        self.single_thread = single_thread
+
+    def __call__(self) -> _SeededMarkovVectorEnv:
+        if self.single_thread:
+            # Worker processes share two cores; several BLAS threads each only stall one another (SPEC section 5).
+            from threadpoolctl import threadpool_limits
+
+            threadpool_limits(1)
+        return _SeededMarkovVectorEnv(self.env_fn(), self.seed_offset)
+
+
+class _ChunkFactory:
+    """Builds the ``ConcatVecEnv`` of one worker process."""
+
+    def __init__(self, copy_factories: list[_CopyFactory]) -> None:
+        self.copy_factories = copy_factories
+
+    def __call__(self) -> ConcatVecEnv:
+        return ConcatVecEnv(self.copy_factories)
+
+
+class CompassVecEnv(VecEnv):
+    """Per-agent SB3 vector env over env copies built by ``env_fns`` (see the module docstring).
+
+    :param env_fns: one constructor per env copy, each returning a PettingZoo ParallelEnv with a fixed agent set
+    :param num_cpus: worker processes; 0 or 1 steps every copy in this process
+    """
+
+    def __init__(self, env_fns: Sequence[ParallelEnvFactory], num_cpus: int = 0) -> None:
+        if len(env_fns) < 1:
+            raise ValueError(f"env_fns must hold at least one constructor, got {len(env_fns)}")
+        if not isinstance(num_cpus, int) or num_cpus < 0:
+            raise ValueError(f"num_cpus must be an integer >= 0, got {num_cpus!r}")
+        probe = env_fns[0]()
+        self.n_env_copies = len(env_fns)
+        self.agents_per_env = len(probe.possible_agents)
+        self.num_cpus = min(num_cpus, self.n_env_copies)
+        observation_space = probe.observation_space(probe.possible_agents[0])
+        action_space = probe.action_space(probe.possible_agents[0])
+        self._render_mode = probe.render_mode
+        probe.close()
+
+        if self.num_cpus <= 1:
+            self.venv = ConcatVecEnv([_CopyFactory(fn, 0, single_thread=False) for fn in env_fns])
+            self._process_starts = None
+        else:
+            chunks = np.array_split(np.arange(self.n_env_copies), self.num_cpus)
+            # ProcConcatVec seeds process p with base + p, whose ConcatVecEnv adds the local index j.
+            factories = [
+                _ChunkFactory([_CopyFactory(env_fns[e], int(chunk[0]) - p, single_thread=True) for e in chunk])
+                for p, chunk in enumerate(chunks)
+            ]
+            self.venv = ProcConcatVec(
+                factories, observation_space, action_space, self.n_env_copies * self.agents_per_env, probe.metadata
+            )
+            self._process_starts = [int(chunk[0]) * self.agents_per_env for chunk in chunks]
+        self._next_seed: int | None = None
+        self._next_options: dict | None = None
+        super().__init__(self.n_env_copies * self.agents_per_env, observation_space, action_space)
+
+    # ------------------------------------------------------------------------------------------ stepping
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed the next ``reset()``: env copy ``e`` gets ``seed + e``. Returns the seed of each index."""
+        if seed is None:
+            seed = int(np.random.randint(0, 2**31 - 1))  # noqa: NPY002 - as SB3, so that its global seeding applies
+        self._next_seed = int(seed)
+        return [self._next_seed + i // self.agents_per_env for i in range(self.num_envs)]
+
+    def set_options(self, options: list[dict] | dict | None = None) -> None:
+        """Options for the next ``reset()``; the same for every copy (SuperSuit passes one options dict down)."""
+        if isinstance(options, list):
+            if any(opt != options[0] for opt in options):
+                raise ValueError("options must be the same for every index (SuperSuit passes one dict to all copies)")
+            options = options[0]
+        self._next_options = options
+
+    def reset(self) -> VecEnvObs:
+        observations, infos = self.venv.reset(seed=self._next_seed, options=self._next_options)
+        self._next_seed = None
+        self._next_options = None
+        self.reset_infos = self._flat_reset_infos(infos)
+        return observations
+
+    def _flat_reset_infos(self, infos: list) -> list[dict[str, Any]]:
+        if self._process_starts is None:
+            return [dict(info) for info in infos]
+        flat: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for start, compressed in zip(self._process_starts, infos, strict=True):
+            for local_index, info in compressed:
+                flat[start + local_index] = dict(info)
+        return flat
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self.venv.step_async(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        observations, rewards, terminations, truncations, raw_infos = self.venv.step_wait()
+        terminations = np.asarray(terminations, dtype=bool)
+        truncations = np.asarray(truncations, dtype=bool)
+        dones = terminations | truncations
+        infos = [dict(info) for info in raw_infos]
+        for i in np.flatnonzero(dones):
+            infos[i]["TimeLimit.truncated"] = bool(truncations[i] and not terminations[i])
+        return observations, np.asarray(rewards, dtype=np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def render(self, mode: str | None = None) -> np.ndarray | None:
+        """The first env copy's picture (its ``render_mode`` is fixed at construction, as in PettingZoo)."""
+        return self.venv.render()
+
+    # ------------------------------------------------------------------------------------- attributes
+    def _par_envs(self, indices: VecEnvIndices) -> list[ParallelEnv]:
+        if self._process_starts is not None:
+            raise AttributeError(
+                "env attributes cannot be reached across processes (num_cpus > 1); use num_cpus=0 to reach them"
+            )
+        return [self.venv.vec_envs[i // self.agents_per_env].par_env for i in self._get_indices(indices)]
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The attribute of the PettingZoo env behind each index (``render_mode`` in any process layout)."""
+        if attr_name == "render_mode":
+            return [self._render_mode for _ in self._get_indices(indices)]
+        return [getattr(env, attr_name) for env in self._par_envs(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        for env in self._par_envs(indices):
+            setattr(env, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        return [getattr(env, method_name)(*method_args, **method_kwargs) for env in self._par_envs(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        """PettingZoo envs carry no gymnasium wrappers."""
+        return [False for _ in self._get_indices(indices)]
+
+
+def make_vec_env(
+    n_envs: int = 1,
+    env_kwargs: dict[str, Any] | None = None,
+    seed: int | None = None,
+    num_cpus: int = 0,
+    env_fn: Callable[..., ParallelEnv] = persistent_monitoring_v0.parallel_env,
+) -> CompassVecEnv:
+    """The per-agent SB3 vector env of ``n_envs`` copies of the monitoring env (``n_envs * M`` indices).
+
+    :param n_envs: number of env copies
+    :param env_kwargs: keywords of every copy's constructor (see ``persistent_monitoring_v0``)
+    :param seed: seed of the first reset (copy ``e`` gets ``seed + e``); None draws one
+    :param num_cpus: worker processes; 0 steps all copies in this process
+    :param env_fn: the ParallelEnv constructor
+    """
+    if not isinstance(n_envs, int) or n_envs < 1:
+        raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+    env_fns = [functools.partial(env_fn, **(env_kwargs or {})) for _ in range(n_envs)]
+    vec_env = CompassVecEnv(env_fns, num_cpus=num_cpus)
+    if seed is not None:
+        vec_env.seed(seed)
+    return vec_env

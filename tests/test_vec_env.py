@@ -1,0 +1,162 @@
+"""The per-agent SB3 vector env: each fix of SuperSuit's defects, the index layout, and SB3 itself on top."""
+
+import numpy as np
+import pytest
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import VecMonitor
+
+from compass_sb3 import CompassVecEnv, make_vec_env
+from compass_sb3.envs import persistent_monitoring_v0
+
+SMALL = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=4)
+
+
+def first_valid_actions(obs):
+    return np.array([np.flatnonzero(mask)[0] for mask in obs["action_mask"]])
+
+
+def run_episode(vec_env, obs):
+    """Step with the first valid move until the episode ends; return the last step's results."""
+    for _ in range(SMALL["budget"]):
+        obs, rewards, dones, infos = vec_env.step(first_valid_actions(obs))
+    return obs, rewards, dones, infos
+
+
+@pytest.fixture(params=[0, 2], ids=["in-process", "two-processes"])
+def num_cpus(request):
+    return request.param
+
+
+def test_copies_are_distinct_and_seeded_like_standalone_envs(num_cpus):
+    vec_env = make_vec_env(3, SMALL, seed=11, num_cpus=num_cpus)
+    obs = vec_env.reset()
+    m = SMALL["n_agents"]
+    graphs = obs["node_graph"][::m]
+    assert not np.array_equal(graphs[0], graphs[1]) and not np.array_equal(graphs[1], graphs[2])
+    for e in range(3):
+        reference, _ = persistent_monitoring_v0.parallel_env(**SMALL).reset(seed=11 + e)
+        for j in range(m):
+            for key, value in reference[f"agent_{j}"].items():
+                np.testing.assert_array_equal(obs[key][e * m + j], value)
+    vec_env.close()
+
+
+def test_process_layout_does_not_change_the_episodes():
+    runs = []
+    for num_cpus in (0, 2):
+        vec_env = make_vec_env(4, SMALL, seed=3, num_cpus=num_cpus)
+        obs = vec_env.reset()
+        rewards = [run_episode(vec_env, obs)[1]]
+        runs.append((obs["node_graph"], np.concatenate(rewards)))
+        vec_env.close()
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
+def test_seed_reproduces_and_unseeded_reset_moves_on():
+    vec_env = make_vec_env(2, SMALL, seed=5)
+    first = vec_env.reset()["node_graph"].copy()
+    second = vec_env.reset()["node_graph"].copy()
+    assert vec_env.seed(5) == [5, 5, 6, 6]
+    again = vec_env.reset()["node_graph"]
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first, second)
+
+
+def test_truncation_is_flagged_for_bootstrapping(num_cpus):
+    vec_env = make_vec_env(2, SMALL, seed=0, num_cpus=num_cpus)
+    obs = vec_env.reset()
+    for step in range(SMALL["budget"]):
+        obs, _, dones, infos = vec_env.step(first_valid_actions(obs))
+        last = step == SMALL["budget"] - 1
+        assert dones.all() == last and dones.any() == last
+        assert all(("TimeLimit.truncated" in info) == last for info in infos)
+    assert all(info["TimeLimit.truncated"] is True for info in infos)
+    assert all(set(info["terminal_observation"]) == set(obs) for info in infos)
+    vec_env.close()
+
+
+def test_terminal_observation_is_the_last_observation_of_the_episode():
+    vec_env = make_vec_env(1, SMALL, seed=2)
+    env = persistent_monitoring_v0.parallel_env(**SMALL)
+    obs = vec_env.reset()
+    env_obs, _ = env.reset(seed=2)
+    for _ in range(SMALL["budget"]):
+        actions = first_valid_actions(obs)
+        obs, _, _, infos = vec_env.step(actions)
+        env_obs, *_ = env.step({f"agent_{j}": int(a) for j, a in enumerate(actions)})
+    for j in range(SMALL["n_agents"]):
+        for key, value in env_obs[f"agent_{j}"].items():
+            np.testing.assert_array_equal(infos[j]["terminal_observation"][key], value)
+
+
+def test_every_index_gets_its_own_info_dict(num_cpus):
+    vec_env = make_vec_env(3, SMALL, seed=0, num_cpus=num_cpus)
+    obs = vec_env.reset()
+    assert len(vec_env.reset_infos) == vec_env.num_envs
+    assert all(isinstance(info, dict) for info in vec_env.reset_infos)
+    assert len({id(info) for info in vec_env.reset_infos}) == vec_env.num_envs
+    _, _, _, infos = vec_env.step(first_valid_actions(obs))
+    assert len({id(info) for info in infos}) == vec_env.num_envs
+    infos[0]["marker"] = 1
+    assert all("marker" not in info for info in infos[1:])
+    vec_env.close()
+
+
+def test_index_layout_is_env_major():
+    vec_env = make_vec_env(3, SMALL, seed=4)
+    obs = vec_env.reset()
+    nodes = vec_env.get_attr("agent_nodes")
+    m = SMALL["n_agents"]
+    for i in range(vec_env.num_envs):
+        assert obs["agent_node"][i, 0] == nodes[i][i % m]
+    assert vec_env.num_envs == 3 * m
+
+
+def test_render_mode_and_attributes():
+    vec_env = make_vec_env(2, {**SMALL, "render_mode": "rgb_array"}, seed=0)
+    vec_env.reset()
+    assert vec_env.render_mode == "rgb_array"
+    assert vec_env.get_attr("render_mode") == ["rgb_array"] * vec_env.num_envs
+    frame = vec_env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    assert vec_env.get_attr("budget", indices=[0]) == [SMALL["budget"]]
+    vec_env.set_attr("reward_weights", (1.0, 0.0, 0.0))
+    assert vec_env.get_attr("reward_weights") == [(1.0, 0.0, 0.0)] * vec_env.num_envs
+    assert vec_env.env_is_wrapped(VecMonitor) == [False] * vec_env.num_envs
+
+
+def test_attributes_across_processes_say_why_they_fail():
+    vec_env = make_vec_env(2, SMALL, seed=0, num_cpus=2)
+    assert vec_env.get_attr("render_mode") == [None] * vec_env.num_envs
+    with pytest.raises(AttributeError, match="num_cpus"):
+        vec_env.get_attr("budget")
+    vec_env.close()
+
+
+def test_vec_monitor_counts_one_episode_per_agent():
+    vec_env = VecMonitor(make_vec_env(2, SMALL, seed=0))
+    obs = vec_env.reset()
+    _, rewards, _, infos = run_episode(vec_env, obs)
+    episodes = [info["episode"] for info in infos]
+    assert [episode["l"] for episode in episodes] == [SMALL["budget"]] * vec_env.num_envs
+    # The team reward: every agent of a copy has the same return.
+    assert episodes[0]["r"] == episodes[1]["r"] and episodes[2]["r"] == episodes[3]["r"]
+
+
+@pytest.mark.parametrize("kwargs, match", [(dict(n_envs=0), "n_envs"), (dict(num_cpus=-1), "num_cpus")])
+def test_bad_arguments_name_themselves(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        make_vec_env(**{"env_kwargs": SMALL, **kwargs})
+    with pytest.raises(ValueError, match="env_fns"):
+        CompassVecEnv([])
+
+
+def test_sb3_ppo_trains_with_a_seed_on_it(num_cpus):
+    # On a 3-node graph every move is valid, so SB3's unmasked PPO can act in it.
+    tiny = dict(n_nodes=3, k_neighbors=2, n_agents=2, n_targets=1, budget=3)
+    vec_env = make_vec_env(2, tiny, num_cpus=num_cpus)
+    model = PPO("MultiInputPolicy", vec_env, n_steps=6, batch_size=12, n_epochs=1, seed=0, device="cpu")
+    model.learn(24)
+    assert model.num_timesteps == 24
+    vec_env.close()

@@ -1,0 +1,290 @@
+"""Wall-clock cost of ``persistent_monitoring_v0`` steps, against per-step scikit-learn GP refits.
+
+For each graph size K (default 100, 200, 400; M = 3 agents, N = 8 targets, other arguments at their defaults,
+training mode ``track_metrics=False``) this runs full episodes with random valid actions (sampled from each agent's
+``action_mask``, outside the timed regions) and reports
+
+- the median time of one ``env.step(actions)`` (the env's batched, incremental GP belief),
+- the median time of ``env.reset()``,
+- the amortised cost per step including reset: (all reset time + all step time) / number of steps,
+- the median time of a reference step: ``env.step`` followed by what the authors' code does every step, a fresh
+  scikit-learn ``GaussianProcessRegressor`` per target fitted on that target's window rows and asked for mean and
+  std at every node at t and t + horizon (:class:`SklearnRefitReference`).
+
+The reference runs on its own env instance, reset with the same seeds and driven by the same actions, so both see
+identical dynamics and windows; the two are stepped alternately so that they share machine conditions. At the last
+step of every episode (outside the timed regions) the reference's predictions are compared with the env's belief,
+and the largest differences are printed. Every process is held to one BLAS/OpenMP thread.
+
+Run from the repository root::
+
+    python benchmarks/bench_env_step.py
+    python benchmarks/bench_env_step.py --nodes 100 200 400 --episodes 60 --seed 0
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread per process; this must happen before numpy (or anything importing it) is loaded.
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_variable] = "1"
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+import scipy  # noqa: E402
+import sklearn  # noqa: E402
+from sklearn.gaussian_process import GaussianProcessRegressor  # noqa: E402
+from sklearn.gaussian_process.kernels import Matern  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
+from compass_sb3.envs.persistent_monitoring_v0 import GP_JITTER, PersistentMonitoringEnv  # noqa: E402
+
+DEFAULT_NODES = (100, 200, 400)
+N_AGENTS = 3
+N_TARGETS = 8
+# 60 episodes of 30 steps give 1800 timed steps and 60 resets per K; the default run takes about a minute on 2 cores.
+DEFAULT_EPISODES = 60
+DEFAULT_SEED = 0
+# Untimed episodes per K before measuring (imports, allocator and cache warm-up).
+WARMUP_EPISODES = 1
+# Warm-up episodes use seeds from here on, away from the measured ones.
+WARMUP_SEED_OFFSET = 1_000_000
+MATERN_NU = 1.5
+NS_PER_MS = 1e6
+CPUINFO_PATH = "/proc/cpuinfo"
+
+
+class SklearnRefitReference:
+    """Stand-in for the authors' per-step GP refits: one scikit-learn GP per target, fitted from scratch.
+
+    After every env step it builds, for each target ``j``, a new ``GaussianProcessRegressor`` with the env's kernel
+    (``Matern(length_scale=[l_s, l_s, l_t], nu=1.5)``, prior variance 1, ``alpha=GP_JITTER``, no hyper-parameter
+    optimisation), fits it on target ``j``'s current window rows and predicts mean and std at all K nodes at t and
+    t + horizon (one ``predict`` call on the 2K stacked query points, ``return_std=True``).
+
+    The rows are taken from the env's belief (``rows[member[j]]``, ``values[j][member[j]]``), so the reference sees
+    exactly the window the env's incremental GP holds; only the GP arithmetic differs.
+
+    :param env: the env whose belief window the reference refits after each of its steps
+    """
+
+    def __init__(self, env: PersistentMonitoringEnv) -> None:
+        self.env = env
+        self.kernel = Matern(
+            length_scale=[env.space_length_scale, env.space_length_scale, env.time_length_scale], nu=MATERN_NU
+        )
+
+    def query_points(self) -> np.ndarray:
+        """(2K, 3) query inputs: every node at t, then every node at t + horizon."""
+        env = self.env
+        xy = env.graph.positions
+        times = np.repeat([env.time, env.time + env.horizon], len(xy))[:, None]
+        return np.hstack([np.vstack([xy, xy]), times])
+
+    def refit_predict(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fit one GP per target on its window rows and predict at the query points.
+
+        :return: mean (N, 2K) and std (N, 2K), time-major like the env's belief
+        """
+        belief = self.env._belief
+        queries = self.query_points()
+        means = np.zeros((belief.n_targets, len(queries)))
+        stds = np.ones((belief.n_targets, len(queries)))  # a target without rows keeps the prior
+        for j in range(belief.n_targets):
+            member = belief.member[j]
+            if not member.any():
+                continue
+            gp = GaussianProcessRegressor(kernel=self.kernel, alpha=GP_JITTER, optimizer=None)
+            gp.fit(belief.rows[member], belief.values[j][member])
+            means[j], stds[j] = gp.predict(queries, return_std=True)
+        return means, stds
+
+    def step(self, actions: dict[str, Any]) -> tuple[Any, ...]:
+        """One reference step: ``env.step(actions)``, then the per-target refits and predictions."""
+        result = self.env.step(actions)
+        self.refit_predict()
+        return result
+
+
+@dataclass
+class Timings:
+    """Raw timings (nanoseconds) of one graph size, and the reference's largest deviation from the env's belief."""
+
+    n_nodes: int
+    step_ns: list[int] = field(default_factory=list)
+    reset_ns: list[int] = field(default_factory=list)
+    reference_step_ns: list[int] = field(default_factory=list)
+    max_mean_diff: float = 0.0
+    max_std_diff: float = 0.0
+
+    def median_step_ms(self) -> float:
+        """Median env step time (ms)."""
+        return float(np.median(self.step_ns)) / NS_PER_MS
+
+    def median_reset_ms(self) -> float:
+        """Median env reset time (ms)."""
+        return float(np.median(self.reset_ns)) / NS_PER_MS
+
+    def amortised_step_ms(self) -> float:
+        """Total reset plus step time divided by the number of steps (ms per step)."""
+        return (sum(self.reset_ns) + sum(self.step_ns)) / len(self.step_ns) / NS_PER_MS
+
+    def median_reference_step_ms(self) -> float:
+        """Median reference step time, env step plus refits (ms)."""
+        return float(np.median(self.reference_step_ns)) / NS_PER_MS
+
+    def speedup(self) -> float:
+        """Median reference step over median env step."""
+        return self.median_reference_step_ms() / self.median_step_ms()
+
+
+def make_env(n_nodes: int) -> PersistentMonitoringEnv:
+    """The benchmarked configuration: K nodes, M agents, N targets, defaults otherwise, training mode."""
+    return persistent_monitoring_v0.parallel_env(
+        n_nodes=n_nodes, n_agents=N_AGENTS, n_targets=N_TARGETS, track_metrics=False
+    )
+
+
+def random_actions(observations: dict[str, dict[str, np.ndarray]], rng: np.random.Generator) -> dict[str, int]:
+    """One valid action per agent, uniform over the entries its ``action_mask`` allows."""
+    return {agent: int(rng.choice(np.flatnonzero(obs["action_mask"]))) for agent, obs in observations.items()}
+
+
+def reference_deviation(env: PersistentMonitoringEnv, reference: SklearnRefitReference) -> tuple[float, float]:
+    """Largest |mean| and |std| differences between the reference's refit and the env's belief, now."""
+    mean, var = env._belief.predict_at_query_points([env.time, env.time + env.horizon])
+    ref_mean, ref_std = reference.refit_predict()
+    return float(np.abs(ref_mean - mean).max()), float(np.abs(ref_std - np.sqrt(var)).max())
+
+
+def run_episode(
+    env: PersistentMonitoringEnv,
+    reference: SklearnRefitReference,
+    seed: int,
+    rng: np.random.Generator,
+    timings: Timings | None,
+) -> None:
+    """One episode of the env and, in lockstep, of the reference; records into ``timings`` unless it is None."""
+    start = time.perf_counter_ns()
+    observations, _ = env.reset(seed=seed)
+    reset_ns = time.perf_counter_ns() - start
+    reference.env.reset(seed=seed)
+    if timings is not None:
+        timings.reset_ns.append(reset_ns)
+    while env.agents:
+        actions = random_actions(observations, rng)
+        start = time.perf_counter_ns()
+        observations, *_ = env.step(actions)
+        step_ns = time.perf_counter_ns() - start
+        start = time.perf_counter_ns()
+        reference.step(actions)
+        reference_ns = time.perf_counter_ns() - start
+        if not np.array_equal(env.agent_nodes, reference.env.agent_nodes):
+            raise RuntimeError("the reference env diverged from the benchmarked env")
+        if timings is not None:
+            timings.step_ns.append(step_ns)
+            timings.reference_step_ns.append(reference_ns)
+    if timings is not None:
+        mean_diff, std_diff = reference_deviation(reference.env, reference)
+        timings.max_mean_diff = max(timings.max_mean_diff, mean_diff)
+        timings.max_std_diff = max(timings.max_std_diff, std_diff)
+
+
+def benchmark(n_nodes: int, episodes: int, seed: int) -> Timings:
+    """Time ``episodes`` episodes at K = ``n_nodes`` after ``WARMUP_EPISODES`` untimed ones."""
+    env, reference_env = make_env(n_nodes), make_env(n_nodes)
+    reference = SklearnRefitReference(reference_env)
+    rng = np.random.default_rng([seed, n_nodes])
+    for episode in range(WARMUP_EPISODES):
+        run_episode(env, reference, seed + WARMUP_SEED_OFFSET + episode, rng, None)
+    timings = Timings(n_nodes)
+    for episode in range(episodes):
+        run_episode(env, reference, seed + episode, rng, timings)
+    env.close()
+    reference_env.close()
+    return timings
+
+
+def cpu_model() -> str:
+    """The CPU model name from /proc/cpuinfo (falls back to ``platform.processor()``)."""
+    try:
+        with open(CPUINFO_PATH, encoding="utf-8") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def header(args: argparse.Namespace) -> str:
+    """One line with library versions, CPU and the run's settings."""
+    return (
+        f"numpy {np.__version__} | scipy {scipy.__version__} | scikit-learn {sklearn.__version__} | "
+        f"Python {platform.python_version()} | CPU: {cpu_model()} ({os.cpu_count()} logical CPUs) | "
+        f"1 thread | M={N_AGENTS}, N={N_TARGETS}, episodes={args.episodes}, seed={args.seed}"
+    )
+
+
+def markdown_table(results: list[Timings]) -> str:
+    """The results as a Markdown table, one row per K."""
+    lines = [
+        "| K | ours median step (ms) | ours reset (ms) | ours amortised incl. reset (ms/step) "
+        "| sklearn-refit reference step (ms) | speed-up (reference / ours median) |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r.n_nodes} | {r.median_step_ms():.3f} | {r.median_reset_ms():.2f} | {r.amortised_step_ms():.3f} "
+            f"| {r.median_reference_step_ms():.3f} | {r.speedup():.1f}x |"
+        )
+    return "\n".join(lines)
+
+
+def ratio_lines(results: list[Timings]) -> list[str]:
+    """Speed-ups per K, and the reference's largest deviation from the env's belief."""
+    lines = ["Ratios (median reference step / median ours step):"]
+    for r in results:
+        lines.append(
+            f"  K={r.n_nodes}: {r.median_reference_step_ms():.3f} / {r.median_step_ms():.3f} = {r.speedup():.1f}x "
+            f"({len(r.step_ns)} steps, {len(r.reset_ns)} resets)"
+        )
+    lines.append("Reference vs env belief at each episode's last step (max abs difference):")
+    for r in results:
+        lines.append(f"  K={r.n_nodes}: mean {r.max_mean_diff:.2e}, std {r.max_std_diff:.2e}")
+    return lines
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Command-line arguments."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--nodes", type=int, nargs="+", default=list(DEFAULT_NODES), help="graph sizes K")
+    parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="timed episodes per K")
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="first episode seed; actions derive from it")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark and print the header, the table and the ratios."""
+    args = parse_args(argv)
+    print(header(args))
+    print()
+    with threadpool_limits(limits=1):
+        results = [benchmark(n_nodes, args.episodes, args.seed) for n_nodes in args.nodes]
+    print(markdown_table(results))
+    print()
+    print("\n".join(ratio_lines(results)))
+
+
+if __name__ == "__main__":
+    main()

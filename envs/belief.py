@@ -173,9 +173,10 @@ class TargetBeliefs:
         :param times: (T,) query times
         :return: (n, T * Q) kernel values, time-major
         """
-        d_time = (self.rows[:, 2:3] - np.asarray(times, dtype=float)[None, :]) ** 2 / self.time_length_scale**2
+        times = np.asarray(times, dtype=float)
+        d_time = (self.rows[:, 2:3] - times[None, :]) ** 2 / self.time_length_scale**2
         scaled = row_sq_dist_space[:, None, :] / self.space_length_scale**2 + d_time[:, :, None]
-        return matern32(scaled).reshape(self.n_rows, -1)
+        return matern32(scaled).reshape(self.n_rows, len(times) * row_sq_dist_space.shape[1])
 
     def predict_from_cross(self, cross: np.ndarray, return_var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Posterior mean and variance of every target at query points, from :meth:`cross_covariance`.

@@ -41,6 +41,8 @@ time_length_scale` are forgotten. GP: Matérn nu = 1.5, length scales (`space_le
 - `history_mask` (H',) int8: 1 where the pooled slot holds data.
 - `node_graph` (K, 35): node coordinates, 32-dimensional Laplacian eigenvector encoding (times sqrt(K)),
   shortest-path distance to the nearest agent (clipped at 1).
+- `graph_neighbors` (K, A) int16: every node's neighbours, nearest first, padded with the node's own index (the
+  graph for a policy that pools over neighbours).
 - `agent_node` (1,): this agent's node; `neighbors` (A,): its neighbours, nearest first, padded with its own node;
   `action_mask` (A,) int8.
 - `state` (4N + 2M + 1,) float32, for a centralized critic: true target positions, true target velocities,
@@ -93,6 +95,8 @@ WINDOW_LENGTH_SCALES = 2.0
 AGENT_DISTANCE_CLIP = 1.0
 GP_JITTER = 1e-6
 DETECTION_POSITIONS = ("target", "agent")
+# Node indices travel as int16 in the per-node neighbour table of the observation.
+MAX_NODES = np.iinfo(np.int16).max
 OBS_DTYPES = {"float16": np.float16, "float32": np.float32}
 
 
@@ -183,7 +187,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             time_length_scale=time_length_scale, obs_dtype=obs_dtype, track_metrics=track_metrics,
             render_mode=render_mode, render_target=render_target,
         )  # fmt: skip
-        _require("n_nodes", n_nodes, _is_int(n_nodes) and n_nodes >= 3, "an integer >= 3")
+        _require("n_nodes", n_nodes, _is_int(n_nodes) and 3 <= n_nodes <= MAX_NODES, f"an integer in [3, {MAX_NODES}]")
         _require("k_neighbors", k_neighbors, _is_int(k_neighbors) and 1 <= k_neighbors < n_nodes,
                  f"an integer in [1, n_nodes - 1] = [1, {n_nodes - 1}]")  # fmt: skip
         _require("n_agents", n_agents, _is_int(n_agents) and 1 <= n_agents <= n_nodes,
@@ -256,6 +260,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "node_history": spaces.Box(-np.inf, np.inf, (self.n_nodes, n_slots, self.n_node_features), dtype),
                 "history_mask": spaces.Box(0, 1, (n_slots,), np.int8),
                 "node_graph": spaces.Box(-np.inf, np.inf, (self.n_nodes, self.n_graph_features), dtype),
+                "graph_neighbors": spaces.Box(0, self.n_nodes - 1, (self.n_nodes, self.n_actions), np.int16),
                 "agent_node": spaces.Box(0, self.n_nodes - 1, (1,), np.int64),
                 "neighbors": spaces.Box(0, self.n_nodes - 1, (self.n_actions,), np.int64),
                 "action_mask": spaces.Box(0, 1, (self.n_actions,), np.int8),
@@ -289,6 +294,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._metric_steps = 0
         static = np.concatenate([self.graph.positions, self.graph.laplacian_encoding, np.zeros((self.n_nodes, 1))], 1)
         self._static_node_graph = to_dtype(static, OBS_DTYPES[self.obs_dtype])
+        self._graph_neighbors = self.graph.neighbors.astype(np.int16)
         self._belief.reset()
         self._belief.set_query_points(self.graph.positions)
         self._history.reset()
@@ -471,6 +477,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "node_history": self._node_history,
                 "history_mask": self._history_mask,
                 "node_graph": self._node_graph,
+                "graph_neighbors": self._graph_neighbors,
                 "agent_node": np.array([self.agent_nodes[m]], dtype=np.int64),
                 "neighbors": neighbors[m].astype(np.int64),
                 "action_mask": masks[m],

@@ -43,7 +43,8 @@ time_length_scale` are forgotten. GP: Matérn nu = 1.5, length scales (`space_le
   shortest-path distance to the nearest agent (clipped at 1).
 - `graph_neighbors` (K, A) int16: every node's neighbours, nearest first, padded with the node's own index (the
   graph for a policy that pools over neighbours).
-- `agent_node` (1,): this agent's node; `neighbors` (A,): its neighbours, nearest first, padded with its own node;
+- `agent_id` (1,): this agent's index m (for policies with one network per agent); `agent_node` (1,): its node;
+  `neighbors` (A,): its neighbours, nearest first, padded with its own node;
   `action_mask` (A,) int8.
 - `state` (4N + 2M + 1,) float32, for a centralized critic: true target positions, true target velocities,
   all agents' coordinates, remaining budget as a fraction.
@@ -261,6 +262,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "history_mask": spaces.Box(0, 1, (n_slots,), np.int8),
                 "node_graph": spaces.Box(-np.inf, np.inf, (self.n_nodes, self.n_graph_features), dtype),
                 "graph_neighbors": spaces.Box(0, self.n_nodes - 1, (self.n_nodes, self.n_actions), np.int16),
+                "agent_id": spaces.Box(0, self.n_agents - 1, (1,), np.int64),
                 "agent_node": spaces.Box(0, self.n_nodes - 1, (1,), np.int64),
                 "neighbors": spaces.Box(0, self.n_nodes - 1, (self.n_actions,), np.int64),
                 "action_mask": spaces.Box(0, 1, (self.n_actions,), np.int8),
@@ -478,6 +480,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "history_mask": self._history_mask,
                 "node_graph": self._node_graph,
                 "graph_neighbors": self._graph_neighbors,
+                "agent_id": np.array([m], dtype=np.int64),
                 "agent_node": np.array([self.agent_nodes[m]], dtype=np.int64),
                 "neighbors": neighbors[m].astype(np.int64),
                 "action_mask": masks[m],

@@ -1,0 +1,218 @@
+"""``CompassPPO``: SB3's PPO extended for COMPASS (paper, Section IV-D).
+
+What it adds to ``stable_baselines3.PPO``:
+
+- the paper's reward curriculum: the env reports its reward terms, and a :class:`TeamRewardWrapper` recombines
+  them with weights that move with rho = min(num_timesteps / curriculum_steps, 1); ``num_timesteps`` counts agent
+  steps, as everywhere in SB3 (one team decision of M agents is M of them);
+- an exponentially decayed learning rate, ``learning_rate * lr_decay ** (1 - progress_remaining)``;
+- minibatches of whole teams (:class:`TeamDictRolloutBuffer`), so that ``CompassPolicy`` encodes each team
+  decision once in training as in rollouts;
+- team-level TensorBoard statistics under ``compass/``: the team's episode return (once per team, not M times),
+  the reward terms, the curriculum weights, and the paper's metrics from the episodes' last infos;
+- :meth:`CompassPPO.act`, which acts for every agent of a PettingZoo env in one call;
+- one torch thread per process on CPU by default (small networks run 3-10x slower on two threads here).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import safe_mean
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
+
+from compass_sb3.buffers import TeamDictRolloutBuffer
+from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWrapper
+from compass_sb3.policies import CompassPolicy, ObservationLayout
+
+METRIC_KEYS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
+# Team episodes whose statistics are averaged in the logs (SB3's ep_info_buffer keeps 100 too).
+STATS_WINDOW = 100
+
+
+class ExponentialSchedule:
+    """``initial * decay ** (1 - progress_remaining)``: from ``initial`` to ``initial * decay`` over training.
+
+    :param initial: the value at the start of training
+    :param decay: the factor reached at the end of training
+    """
+
+    def __init__(self, initial: float, decay: float) -> None:
+        self.initial = initial
+        self.decay = decay
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.initial * self.decay ** (1.0 - progress_remaining)
+
+    def __repr__(self) -> str:
+        return f"ExponentialSchedule(initial={self.initial}, decay={self.decay})"
+
+
+class CompassPPO(PPO):
+    """PPO with the COMPASS reward curriculum, team statistics and team-grouped minibatches.
+
+    :param policy: "CompassPolicy" (or any SB3 policy for Dict observations)
+    :param env: a per-agent vector env from :func:`compass_sb3.make_vec_env` (wrapped in ``VecMonitor`` if not yet)
+    :param learning_rate: initial learning rate (paper: 1e-4), or a schedule of progress_remaining
+    :param lr_decay: with a float learning rate, the factor it decays to by the end of training (1 = constant)
+    :param n_steps: rollout length per env index (paper: T = 100)
+    :param batch_size: minibatch size in agent samples; a multiple of M
+    :param n_epochs: epochs over each rollout
+    :param gamma: discount (paper: 0.99)
+    :param gae_lambda: GAE lambda (paper: 0.95)
+    :param clip_range: PPO clip (paper: 0.2)
+    :param ent_coef: entropy coefficient
+    :param vf_coef: value loss coefficient
+    :param max_grad_norm: gradient clipping norm
+    :param curriculum: apply the paper's reward curriculum (False: fixed ``reward_weights``)
+    :param curriculum_steps: agent steps over which rho goes from 0 to 1
+    :param reward_weights: fixed (alpha_info, alpha_cov, alpha_path) when ``curriculum`` is False
+    :param torch_threads: torch threads of this process on CPU (None leaves torch's setting)
+    :param kwargs: the other keywords of ``stable_baselines3.PPO`` (tensorboard_log, policy_kwargs, seed, ...)
+    """
+
+    policy_aliases = {**PPO.policy_aliases, "CompassPolicy": CompassPolicy}
+
+    def __init__(
+        self,
+        policy: str | type[CompassPolicy],
+        env: GymEnv | None,
+        learning_rate: float | Schedule = 1e-4,
+        lr_decay: float = 0.1,
+        n_steps: int = 100,
+        batch_size: int = 240,
+        n_epochs: int = 4,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        clip_range: float | Schedule = 0.2,
+        ent_coef: float = 0.01,
+        vf_coef: float = 0.5,
+        max_grad_norm: float = 0.5,
+        curriculum: bool = True,
+        curriculum_steps: int = 1_800_000,
+        reward_weights: tuple[float, float, float] = (1.5, 0.4, 0.1),
+        torch_threads: int | None = 1,
+        rollout_buffer_class: type[RolloutBuffer] | None = TeamDictRolloutBuffer,
+        rollout_buffer_kwargs: dict[str, Any] | None = None,
+        _init_setup_model: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        if not 0 < lr_decay <= 1:
+            raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}")
+        if not isinstance(curriculum_steps, int) or curriculum_steps < 1:
+            raise ValueError(f"curriculum_steps must be an integer >= 1, got {curriculum_steps!r}")
+        if len(reward_weights) != 3 or any(w < 0 for w in reward_weights):
+            raise ValueError(f"reward_weights must be three numbers >= 0, got {reward_weights!r}")
+        if torch_threads is not None and (not isinstance(torch_threads, int) or torch_threads < 1):
+            raise ValueError(f"torch_threads must be None or an integer >= 1, got {torch_threads!r}")
+        self.lr_decay = lr_decay
+        self.curriculum = curriculum
+        self.curriculum_steps = curriculum_steps
+        self.reward_weights = tuple(reward_weights)
+        self.torch_threads = torch_threads
+        self.schedule = LinearCurriculum()
+        if torch_threads is not None:
+            torch.set_num_threads(torch_threads)
+        if isinstance(learning_rate, (int, float)) and lr_decay != 1:
+            learning_rate = ExponentialSchedule(float(learning_rate), lr_decay)
+        self.team_size = 1
+        if env is not None:
+            env = self._wrap_team_env(env)
+            if batch_size % self.team_size:
+                raise ValueError(f"batch_size ({batch_size}) must be a multiple of the number of agents ({self.team_size})")
+        if rollout_buffer_class is TeamDictRolloutBuffer:
+            rollout_buffer_kwargs = {"team_size": self.team_size, **(rollout_buffer_kwargs or {})}
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            batch_size=batch_size,
+            n_epochs=n_epochs,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            clip_range=clip_range,
+            ent_coef=ent_coef,
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,
+            rollout_buffer_class=rollout_buffer_class,
+            rollout_buffer_kwargs=rollout_buffer_kwargs,
+            _init_setup_model=_init_setup_model,
+            **kwargs,
+        )
+        self.team_episodes: deque[dict[str, float]] = deque(maxlen=STATS_WINDOW)
+
+    def _wrap_team_env(self, env: GymEnv) -> TeamRewardWrapper:
+        if not isinstance(env, VecEnv):
+            raise ValueError("env must be a VecEnv from compass_sb3.make_vec_env (one index per agent)")
+        self.team_size = ObservationLayout.from_space(env.observation_space).n_agents
+        if not is_vecenv_wrapped(env, VecMonitor):
+            env = VecMonitor(env)
+        return TeamRewardWrapper(env, self.team_size, self._weights_at(0.0))
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        if not isinstance(env, TeamRewardWrapper):
+            env = self._wrap_team_env(env)
+        super().set_env(env, force_reset=force_reset)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "team_episodes"]
+
+    # ----------------------------------------------------------------------------------------- curriculum
+    @property
+    def progress(self) -> float:
+        """rho: training progress of the curriculum, in [0, 1]."""
+        return min(self.num_timesteps / self.curriculum_steps, 1.0)
+
+    def _weights_at(self, rho: float) -> tuple[float, float, float]:
+        return self.schedule.weights(rho) if self.curriculum else self.reward_weights
+
+    def current_reward_weights(self) -> tuple[float, float, float]:
+        """(alpha_info, alpha_cov, alpha_path) in force now."""
+        return self._weights_at(self.progress)
+
+    def collect_rollouts(self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int) -> bool:
+        env.set_weights(self.current_reward_weights())
+        return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
+
+    # ---------------------------------------------------------------------------------------- statistics
+    def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
+        super()._update_info_buffer(infos, dones)
+        for info in infos[:: self.team_size]:
+            if "team_episode" in info:
+                self.team_episodes.append({**info["team_episode"], **info.get("episode_metrics", {})})
+
+    def dump_logs(self, iteration: int = 0) -> None:
+        if self.team_episodes:
+            episodes = list(self.team_episodes)
+            self.logger.record("compass/team_return", safe_mean([e["return"] for e in episodes]))
+            for name in REWARD_TERMS:
+                self.logger.record(f"compass/{name}", safe_mean([e[name] for e in episodes]))
+            for name in METRIC_KEYS:
+                values = [e[name] for e in episodes if name in e]
+                if values:
+                    self.logger.record(f"compass/{name}", safe_mean(values))
+        for name, weight in zip(("alpha_info", "alpha_cov", "alpha_path"), self.current_reward_weights(), strict=True):
+            self.logger.record(f"compass/{name}", weight)
+        self.logger.record("compass/curriculum_progress", self.progress)
+        super().dump_logs(iteration)
+
+    def learn(self, total_timesteps: int, callback=None, log_interval: int = 1, tb_log_name: str = "CompassPPO",
+              reset_num_timesteps: bool = True, progress_bar: bool = False) -> CompassPPO:  # fmt: skip
+        """SB3's ``learn``; TensorBoard runs are named ``CompassPPO_<n>``."""
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+
+    # ---------------------------------------------------------------------------------------- deployment
+    def act(self, observations: dict[str, dict[str, np.ndarray]], deterministic: bool = True) -> dict[str, int]:
+        """Actions for every agent of a PettingZoo env from its per-agent observations, in one call."""
+        agents = list(observations)
+        batch = {key: np.stack([observations[agent][key] for agent in agents]) for key in observations[agents[0]]}
+        actions, _ = self.predict(batch, deterministic=deterministic)
+        return {agent: int(action) for agent, action in zip(agents, actions, strict=True)}

@@ -1,0 +1,198 @@
+"""``CompassPolicy``: an SB3 ``ActorCriticPolicy`` around the COMPASS spatio-temporal attention network.
+
+The actor reads only what an agent observes on board (the shared belief's node history, the graph, its own node
+and moves); the critic also reads the env's centralized ``state``, which the actor never sees. Observations of the M
+agents of one team decision share their node tensors, so the encoder runs once for them: whenever a batch holds
+such groups (consecutive rows, as the vector env and ``CompassPPO``'s minibatches lay them out) and they really
+are equal, the group is encoded once and its agents read the same node embeddings.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.distributions import Distribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.preprocessing import preprocess_obs
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from compass_sb3.policies.layout import ObservationLayout
+from compass_sb3.policies.networks import NeighbourAttentionActor, SpatioTemporalEncoder, ValueHead
+
+# Observation keys the encoder reads; equal across the agents of one team decision.
+TEAM_KEYS = ("node_history", "history_mask", "node_graph", "graph_neighbors")
+
+
+class CompassNetwork(nn.Module):
+    """One encoder with its actor and critic heads (one per agent when parameters are not shared)."""
+
+    def __init__(self, layout: ObservationLayout, encoder_kwargs: dict[str, Any], state_size: int) -> None:
+        super().__init__()
+        self.encoder = SpatioTemporalEncoder(layout, **encoder_kwargs)
+        self.actor = NeighbourAttentionActor(encoder_kwargs["d_model"])
+        self.critic = ValueHead(encoder_kwargs["d_model"], state_size)
+
+
+class CompassPolicy(ActorCriticPolicy):
+    """Actor-critic policy with the COMPASS network and a centralized value input.
+
+    :param observation_space: the env's per-agent Dict observation space
+    :param action_space: the env's ``Discrete(A)`` action space
+    :param lr_schedule: learning-rate schedule (given by the algorithm)
+    :param d_model: embedding size of every layer
+    :param n_heads: attention heads of the temporal and spatial encoders; must divide ``d_model``
+    :param n_layers: spatial Transformer layers
+    :param ff_dim: feed-forward width of the spatial Transformer (None: 2 * d_model)
+    :param presence: use the agent-presence flag and embedding ("No PresenceInfo" ablation: False)
+    :param spatial_attention: Transformer over the nodes ("No SpatialAttn" ablation: False, neighbour mean pooling)
+    :param temporal_attention: attention over the history ("No TemporalAttn" ablation: False, uniform average)
+    :param share_parameters: one network for all agents (STAMP*: False, one network per agent)
+    :param centralized_critic: feed the env's ``state`` to the critic (STAMP*: False)
+    :param use_sde: must be False (passed by SB3's on-policy algorithms)
+    :param optimizer_class: optimizer
+    :param optimizer_kwargs: optimizer keywords, excluding the learning rate
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        d_model: int = 128,
+        n_heads: int = 4,
+        n_layers: int = 1,
+        ff_dim: int | None = None,
+        presence: bool = True,
+        spatial_attention: bool = True,
+        temporal_attention: bool = True,
+        share_parameters: bool = True,
+        centralized_critic: bool = True,
+        use_sde: bool = False,
+        optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        self.layout = ObservationLayout.from_space(observation_space)
+        if not isinstance(action_space, spaces.Discrete) or action_space.n != self.layout.n_actions:
+            raise ValueError(
+                f"action_space must be Discrete({self.layout.n_actions}) to match the observation, got {action_space}"
+            )
+        for name, value in (("d_model", d_model), ("n_heads", n_heads), ("n_layers", n_layers)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if d_model % n_heads:
+            raise ValueError(f"d_model ({d_model}) must be divisible by n_heads ({n_heads})")
+        if ff_dim is not None and (not isinstance(ff_dim, int) or ff_dim < 1):
+            raise ValueError(f"ff_dim must be None or an integer >= 1, got {ff_dim!r}")
+        if use_sde:
+            raise ValueError("use_sde must be False: CompassPolicy acts in a discrete action space")
+        self.d_model = d_model
+        self.n_heads = n_heads
+        self.n_layers = n_layers
+        self.ff_dim = ff_dim if ff_dim is not None else 2 * d_model
+        self.presence = presence
+        self.spatial_attention = spatial_attention
+        self.temporal_attention = temporal_attention
+        self.share_parameters = share_parameters
+        self.centralized_critic = centralized_critic
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            ortho_init=False,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        encoder_kwargs = dict(
+            d_model=self.d_model,
+            n_heads=self.n_heads,
+            n_layers=self.n_layers,
+            ff_dim=self.ff_dim,
+            presence=self.presence,
+            spatial_attention=self.spatial_attention,
+            temporal_attention=self.temporal_attention,
+        )
+        state_size = self.layout.state_size if self.centralized_critic else 0
+        n_networks = 1 if self.share_parameters else self.layout.n_agents
+        self.networks = nn.ModuleList(CompassNetwork(self.layout, encoder_kwargs, state_size) for _ in range(n_networks))
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        for unused in ("net_arch", "activation_fn", "ortho_init", "log_std_init", "squash_output", "full_std",
+                       "use_expln", "features_extractor_class", "features_extractor_kwargs",
+                       "share_features_extractor", "normalize_images"):  # fmt: skip
+            data.pop(unused, None)
+        data.update(
+            d_model=self.d_model,
+            n_heads=self.n_heads,
+            n_layers=self.n_layers,
+            ff_dim=self.ff_dim,
+            presence=self.presence,
+            spatial_attention=self.spatial_attention,
+            temporal_attention=self.temporal_attention,
+            share_parameters=self.share_parameters,
+            centralized_critic=self.centralized_critic,
+        )
+        return data
+
+    # --------------------------------------------------------------------------------------- the network
+    def team_groups(self, obs: dict[str, torch.Tensor]) -> int:
+        """Size of the groups of consecutive rows that share their node tensors: M if every group does, else 1."""
+        m = self.layout.n_agents
+        batch = obs["node_history"].shape[0]
+        if m == 1 or batch % m:
+            return 1
+        for key in TEAM_KEYS:
+            grouped = obs[key].reshape(batch // m, m, -1)
+            if not torch.equal(grouped, grouped[:, :1].expand_as(grouped)):
+                return 1
+        return m
+
+    def _network_outputs(self, network: CompassNetwork, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        group = self.team_groups(obs)
+        team_obs = {key: obs[key][::group] for key in TEAM_KEYS}  # the first agent of each group
+        nodes = network.encoder(team_obs)
+        return network.actor(nodes, obs, group), network.critic(nodes, obs, group)
+
+    def logits_and_values(self, obs: PyTorchObs) -> tuple[torch.Tensor, torch.Tensor]:
+        """Move logits (B, A), masked, and values (B, 1) of a batch of per-agent observations."""
+        obs = preprocess_obs(obs, self.observation_space, normalize_images=False)
+        if self.share_parameters:
+            return self._network_outputs(self.networks[0], obs)
+        agent_id = obs["agent_id"].long().reshape(-1)
+        batch = agent_id.shape[0]
+        logits = obs["action_mask"].new_empty((batch, self.layout.n_actions))
+        values = obs["action_mask"].new_empty((batch, 1))
+        for m, network in enumerate(self.networks):
+            rows = torch.nonzero(agent_id == m).reshape(-1)
+            if len(rows):
+                subset = {key: value[rows] for key, value in obs.items()}
+                logits[rows], values[rows] = self._network_outputs(network, subset)
+        return logits, values
+
+    # -------------------------------------------------------------------------------------- SB3 interface
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        logits, values = self.logits_and_values(obs)
+        distribution = self.action_dist.proba_distribution(action_logits=logits)
+        actions = distribution.get_actions(deterministic=deterministic)
+        return actions, values, distribution.log_prob(actions)
+
+    def evaluate_actions(self, obs: PyTorchObs, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        logits, values = self.logits_and_values(obs)
+        distribution = self.action_dist.proba_distribution(action_logits=logits)
+        return values, distribution.log_prob(actions), distribution.entropy()
+
+    def get_distribution(self, obs: PyTorchObs) -> Distribution:
+        logits, _ = self.logits_and_values(obs)
+        return self.action_dist.proba_distribution(action_logits=logits)
+
+    def predict_values(self, obs: PyTorchObs) -> torch.Tensor:
+        return self.logits_and_values(obs)[1]
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> torch.Tensor:
+        return self.get_distribution(observation).get_actions(deterministic=deterministic)

@@ -1,0 +1,211 @@
+"""The COMPASS spatio-temporal attention network (paper, Section IV-C), as torch modules.
+
+``SpatioTemporalEncoder`` maps one observation to an embedding of every node; it depends only on what all agents
+of a team decision share (the node history and the graph), so a team's agents can share one encoding.
+``NeighbourAttentionActor`` and ``ValueHead`` read that embedding per agent.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from compass_sb3.policies.layout import LAPLACIAN_ENCODING_DIM, ObservationLayout
+
+# Attention logits are squashed to [-C, C] before masking (the clipping of attention-based routing policies,
+# Kool et al. 2019, also used by the authors' STAMP), so that no move's probability collapses early in training.
+LOGIT_CLIP = 10.0
+# Masked moves get this logit: exp underflows to exactly 0, while softmax and entropy stay finite.
+MASKED_LOGIT = -1e9
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
+    """Mean of ``values`` over ``dim`` where ``mask`` (broadcastable, 1 = keep) is set."""
+    mask = mask.to(values.dtype)
+    return (values * mask).sum(dim) / mask.sum(dim).clamp(min=1.0)
+
+
+class InputProjection(nn.Module):
+    """Per-component linear embeddings of a history frame (GP features, presence, coordinates), then one projection.
+
+    :param layout: the observation layout
+    :param d_model: embedding size
+    :param presence: embed the presence flag (False: the "No PresenceInfo" ablation drops it)
+    """
+
+    def __init__(self, layout: ObservationLayout, d_model: int, presence: bool) -> None:
+        super().__init__()
+        self.gp_features = layout.gp_features
+        self.presence = presence
+        self.gp = nn.Linear(layout.gp_features, d_model)
+        self.coordinates = nn.Linear(2, d_model)
+        self.presence_flag = nn.Linear(1, d_model) if presence else None
+        n_components = 3 if presence else 2
+        self.project = nn.Linear(n_components * d_model, d_model)
+
+    def forward(self, node_history: torch.Tensor, coordinates: torch.Tensor) -> torch.Tensor:
+        """(B, K, H', F) history and (B, K, 2) coordinates to (B, K, H', d) embeddings."""
+        n_slots = node_history.shape[2]
+        parts = [
+            self.gp(node_history[..., : self.gp_features]),
+            self.coordinates(coordinates).unsqueeze(2).expand(-1, -1, n_slots, -1),
+        ]
+        if self.presence_flag is not None:
+            parts.append(self.presence_flag(node_history[..., self.gp_features :]))
+        return self.project(torch.relu(torch.cat(parts, dim=-1)))
+
+
+class TemporalEncoder(nn.Module):
+    """Attention of each node's newest pooled step (query) over its pooled history (keys and values).
+
+    :param d_model: embedding size
+    :param n_heads: attention heads
+    :param attention: False gives the "No TemporalAttn" ablation: a uniform average over the valid history
+    """
+
+    def __init__(self, d_model: int, n_heads: int, attention: bool) -> None:
+        super().__init__()
+        self.attention = nn.MultiheadAttention(d_model, n_heads, batch_first=True) if attention else None
+        self.norm = nn.LayerNorm(d_model)
+
+    def forward(self, history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
+        """(B, K, H', d) embeddings and (B, H') validity to (B, K, d)."""
+        batch, n_nodes, n_slots, d_model = history.shape
+        if self.attention is None:
+            return self.norm(masked_mean(history, history_mask[:, None, :, None], dim=2))
+        sequence = history.reshape(batch * n_nodes, n_slots, d_model)
+        query = sequence[:, -1:]
+        padding = (history_mask < 0.5).repeat_interleave(n_nodes, dim=0)
+        fused, _ = self.attention(query, sequence, sequence, key_padding_mask=padding, need_weights=False)
+        return self.norm(query + fused).reshape(batch, n_nodes, d_model)
+
+
+class NeighbourMeanPooling(nn.Module):
+    """The "No SpatialAttn" ablation: each layer averages a node with its graph neighbours instead of attending.
+
+    :param d_model: embedding size
+    :param n_layers: rounds of pooling
+    """
+
+    def __init__(self, d_model: int, n_layers: int) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(nn.Linear(d_model, d_model) for _ in range(n_layers))
+        self.norms = nn.ModuleList(nn.LayerNorm(d_model) for _ in range(n_layers))
+
+    def forward(self, nodes: torch.Tensor, graph_neighbors: torch.Tensor) -> torch.Tensor:
+        """(B, K, d) embeddings and (B, K, A) neighbour indices (padded with the node itself) to (B, K, d)."""
+        batch, n_nodes, n_actions = graph_neighbors.shape
+        flat_index = graph_neighbors.reshape(batch, n_nodes * n_actions, 1)
+        for linear, norm in zip(self.layers, self.norms, strict=True):
+            gathered = nodes.gather(1, flat_index.expand(-1, -1, nodes.shape[-1])).reshape(batch, n_nodes, n_actions, -1)
+            # Padding repeats the node itself, which keeps it in its own neighbourhood average.
+            nodes = norm(nodes + torch.relu(linear(gathered.mean(2))))
+        return nodes
+
+
+class SpatioTemporalEncoder(nn.Module):
+    """Node embeddings ``e_final`` of one observation (paper Fig. 2: input projection, temporal, spatial encoders).
+
+    :param layout: the observation layout
+    :param d_model: embedding size
+    :param n_heads: heads of the temporal and spatial attention
+    :param n_layers: spatial Transformer layers (or pooling rounds without spatial attention)
+    :param ff_dim: feed-forward width of the spatial Transformer
+    :param presence: use the presence flag and the presence embedding
+    :param spatial_attention: Transformer over all nodes (False: mean pooling over graph neighbours)
+    :param temporal_attention: attention over the history (False: uniform average)
+    """
+
+    def __init__(
+        self,
+        layout: ObservationLayout,
+        d_model: int,
+        n_heads: int,
+        n_layers: int,
+        ff_dim: int,
+        presence: bool,
+        spatial_attention: bool,
+        temporal_attention: bool,
+    ) -> None:
+        super().__init__()
+        self.presence = presence
+        self.input_projection = InputProjection(layout, d_model, presence)
+        self.temporal = TemporalEncoder(d_model, n_heads, temporal_attention)
+        self.laplacian = nn.Linear(LAPLACIAN_ENCODING_DIM, d_model)
+        self.presence_embedding = nn.Embedding(2, d_model) if presence else None
+        if spatial_attention:
+            layer = nn.TransformerEncoderLayer(d_model, n_heads, ff_dim, dropout=0.0, batch_first=True)
+            self.spatial: nn.Module = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        else:
+            self.spatial = NeighbourMeanPooling(d_model, n_layers)
+        self.output = nn.Linear(d_model + 1, d_model)
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Observation tensors (batch first, as SB3 preprocesses them) to (B, K, d) node embeddings."""
+        node_graph = obs["node_graph"]
+        coordinates = node_graph[..., :2]
+        laplacian = node_graph[..., 2 : 2 + LAPLACIAN_ENCODING_DIM]
+        nearest_agent = node_graph[..., -1:]
+        history = self.input_projection(obs["node_history"], coordinates)
+        nodes = self.temporal(history, obs["history_mask"]) + self.laplacian(laplacian)
+        if self.presence_embedding is not None:
+            present_now = obs["node_history"][:, :, -1, -1].round().long().clamp(0, 1)
+            nodes = nodes + self.presence_embedding(present_now)
+        if isinstance(self.spatial, NeighbourMeanPooling):
+            nodes = self.spatial(nodes, obs["graph_neighbors"].long())
+        else:
+            nodes = self.spatial(nodes)
+        return self.output(torch.cat([nodes, nearest_agent], dim=-1))
+
+
+def gather_nodes(nodes: torch.Tensor, index: torch.Tensor, group: int = 1) -> torch.Tensor:
+    """Embeddings at ``index`` (B, J) as (B, J, d), from ``nodes`` (B / group, K, d) shared by groups of rows.
+
+    Row ``b`` of the batch reads the embeddings of its team ``b // group``; no per-row copy of ``nodes`` is made.
+    """
+    batch, width = index.shape
+    team_index = index.long().reshape(batch // group, group * width, 1)
+    picked = nodes.gather(1, team_index.expand(-1, -1, nodes.shape[-1]))
+    return picked.reshape(batch, width, nodes.shape[-1])
+
+
+class NeighbourAttentionActor(nn.Module):
+    """Single-head attention of the agent's node over its neighbours; the scores are the move logits.
+
+    :param d_model: embedding size
+    """
+
+    def __init__(self, d_model: int) -> None:
+        super().__init__()
+        self.query = nn.Linear(d_model, d_model, bias=False)
+        self.key = nn.Linear(d_model, d_model, bias=False)
+        self.scale = d_model**-0.5
+
+    def forward(self, nodes: torch.Tensor, obs: dict[str, torch.Tensor], group: int = 1) -> torch.Tensor:
+        """(B, A) logits, ``MASKED_LOGIT`` on the moves the action mask forbids (``group``: see ``gather_nodes``)."""
+        here = gather_nodes(nodes, obs["agent_node"], group)  # (B, 1, d)
+        neighbours = gather_nodes(nodes, obs["neighbors"], group)  # (B, A, d)
+        scores = (self.query(here) * self.key(neighbours)).sum(-1) * self.scale
+        logits = LOGIT_CLIP * torch.tanh(scores)
+        return logits.masked_fill(obs["action_mask"] < 0.5, MASKED_LOGIT)
+
+
+class ValueHead(nn.Module):
+    """State value from the agent's node embedding and, for a centralized critic, the env's ``state``.
+
+    :param d_model: embedding size
+    :param state_size: size of the centralized state, or 0 for a decentralized critic
+    """
+
+    def __init__(self, d_model: int, state_size: int) -> None:
+        super().__init__()
+        self.state_projection = nn.Linear(state_size, d_model) if state_size else None
+        width = 2 * d_model if state_size else d_model
+        self.mlp = nn.Sequential(nn.Linear(width, d_model), nn.ReLU(), nn.Linear(d_model, 1))
+
+    def forward(self, nodes: torch.Tensor, obs: dict[str, torch.Tensor], group: int = 1) -> torch.Tensor:
+        """(B, 1) values (``group``: see ``gather_nodes``)."""
+        features = gather_nodes(nodes, obs["agent_node"], group).squeeze(1)
+        if self.state_projection is not None:
+            features = torch.cat([features, torch.relu(self.state_projection(obs["state"]))], dim=-1)
+        return self.mlp(features)

@@ -31,7 +31,7 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
         n_samples = self.buffer_size * self.n_envs
         if batch_size is not None and batch_size % self.team_size:
             raise ValueError(f"batch_size ({batch_size}) must be a multiple of the team size ({self.team_size})")
-        teams = np.random.permutation(n_samples // self.team_size)
+        teams = np.random.permutation(n_samples // self.team_size)  # noqa: NPY002 - SB3 seeds the global RNG
         indices = (teams[:, None] * self.team_size + np.arange(self.team_size)).ravel()
         if not self.generator_ready:
             for key, obs in self.observations.items():

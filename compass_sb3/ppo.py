@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
@@ -126,7 +126,7 @@ class CompassPPO(PPO):
         if env is not None:
             env = self._wrap_team_env(env)
             if batch_size % self.team_size:
-                raise ValueError(f"batch_size ({batch_size}) must be a multiple of the number of agents ({self.team_size})")
+                raise ValueError(f"batch_size ({batch_size}) must be a multiple of M = {self.team_size}")
         if rollout_buffer_class is TeamDictRolloutBuffer:
             rollout_buffer_kwargs = {"team_size": self.team_size, **(rollout_buffer_kwargs or {})}
         super().__init__(
@@ -178,7 +178,9 @@ class CompassPPO(PPO):
         """(alpha_info, alpha_cov, alpha_path) in force now."""
         return self._weights_at(self.progress)
 
-    def collect_rollouts(self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int) -> bool:
+    def collect_rollouts(
+        self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int
+    ) -> bool:
         env.set_weights(self.current_reward_weights())
         return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
 

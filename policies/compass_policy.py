@@ -118,7 +118,9 @@ class CompassPolicy(ActorCriticPolicy):
         )
         state_size = self.layout.state_size if self.centralized_critic else 0
         n_networks = 1 if self.share_parameters else self.layout.n_agents
-        self.networks = nn.ModuleList(CompassNetwork(self.layout, encoder_kwargs, state_size) for _ in range(n_networks))
+        self.networks = nn.ModuleList(
+            CompassNetwork(self.layout, encoder_kwargs, state_size) for _ in range(n_networks)
+        )
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -182,7 +184,9 @@ class CompassPolicy(ActorCriticPolicy):
         actions = distribution.get_actions(deterministic=deterministic)
         return actions, values, distribution.log_prob(actions)
 
-    def evaluate_actions(self, obs: PyTorchObs, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def evaluate_actions(
+        self, obs: PyTorchObs, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         logits, values = self.logits_and_values(obs)
         distribution = self.action_dist.proba_distribution(action_logits=logits)
         return values, distribution.log_prob(actions), distribution.entropy()

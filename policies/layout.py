@@ -75,5 +75,5 @@ class ObservationLayout:
             if shapes[key] != shape:
                 raise ValueError(f"{where}; {key} must have shape {shape}, got {shapes[key]}")
         if n_actions < 1 or extra_state < 2 or extra_state % 2:
-            raise ValueError(f"{where}; state must be (4N + 2M + 1,) = (4 * {n_targets} + 2M + 1,), got {shapes['state']}")
+            raise ValueError(f"{where}; state must be (4N + 2M + 1,) with N = {n_targets}, got {shapes['state']}")
         return cls(n_nodes, n_slots, n_targets, extra_state // 2, n_actions, shapes["state"][0])

@@ -97,7 +97,8 @@ class NeighbourMeanPooling(nn.Module):
         batch, n_nodes, n_actions = graph_neighbors.shape
         flat_index = graph_neighbors.reshape(batch, n_nodes * n_actions, 1)
         for linear, norm in zip(self.layers, self.norms, strict=True):
-            gathered = nodes.gather(1, flat_index.expand(-1, -1, nodes.shape[-1])).reshape(batch, n_nodes, n_actions, -1)
+            gathered = nodes.gather(1, flat_index.expand(-1, -1, nodes.shape[-1]))
+            gathered = gathered.reshape(batch, n_nodes, n_actions, -1)
             # Padding repeats the node itself, which keeps it in its own neighbourhood average.
             nodes = norm(nodes + torch.relu(linear(gathered.mean(2))))
         return nodes

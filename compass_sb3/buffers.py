@@ -12,9 +12,9 @@ from stable_baselines3.common.type_aliases import DictRolloutBufferSamples
 class TeamDictRolloutBuffer(DictRolloutBuffer):
     """SB3's ``DictRolloutBuffer`` with minibatches made of whole teams.
 
-    After SB3 flattens the buffer, sample ``step * n_envs + e * M + j`` is agent ``j`` of env copy ``e`` at ``step``,
-    so the M agents of a team decision are M consecutive samples. Shuffling whole teams keeps them consecutive in
-    every minibatch, which lets ``CompassPolicy`` encode each team once.
+    After SB3 flattens the buffer (env-major), sample ``(e * M + j) * n_steps + step`` is agent ``j`` of env copy
+    ``e`` at ``step``. The minibatches shuffle whole team decisions ``(e, step)`` and lay out each as its M agents
+    in consecutive rows, which lets ``CompassPolicy`` encode each team once.
 
     :param team_size: M, agents per env copy; ``n_envs`` and the batch size must be multiples of it
     (other parameters as ``DictRolloutBuffer``)
@@ -32,7 +32,9 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
         if batch_size is not None and batch_size % self.team_size:
             raise ValueError(f"batch_size ({batch_size}) must be a multiple of the team size ({self.team_size})")
         teams = np.random.permutation(n_samples // self.team_size)  # noqa: NPY002 - SB3 seeds the global RNG
-        indices = (teams[:, None] * self.team_size + np.arange(self.team_size)).ravel()
+        copy, step = np.divmod(teams, self.buffer_size)
+        first_agent = copy * self.team_size
+        indices = ((first_agent[:, None] + np.arange(self.team_size)) * self.buffer_size + step[:, None]).ravel()
         if not self.generator_ready:
             for key, obs in self.observations.items():
                 self.observations[key] = self.swap_and_flatten(obs)

@@ -28,6 +28,9 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Ten
 class InputProjection(nn.Module):
     """Per-component linear embeddings of a history frame (GP features, presence, coordinates), then one projection.
 
+    The final projection of the concatenated embeddings is written as a sum of per-component projections (the same
+    linear map), so that the coordinates, which do not change over the history, are embedded once per node.
+
     :param layout: the observation layout
     :param d_model: embedding size
     :param presence: embed the presence flag (False: the "No PresenceInfo" ablation drops it)
@@ -36,23 +39,18 @@ class InputProjection(nn.Module):
     def __init__(self, layout: ObservationLayout, d_model: int, presence: bool) -> None:
         super().__init__()
         self.gp_features = layout.gp_features
-        self.presence = presence
-        self.gp = nn.Linear(layout.gp_features, d_model)
-        self.coordinates = nn.Linear(2, d_model)
-        self.presence_flag = nn.Linear(1, d_model) if presence else None
-        n_components = 3 if presence else 2
-        self.project = nn.Linear(n_components * d_model, d_model)
+        self.gp = nn.Sequential(nn.Linear(layout.gp_features, d_model), nn.ReLU(), nn.Linear(d_model, d_model))
+        self.coordinates = nn.Sequential(nn.Linear(2, d_model), nn.ReLU(), nn.Linear(d_model, d_model, bias=False))
+        self.presence_flag = (
+            nn.Sequential(nn.Linear(1, d_model), nn.ReLU(), nn.Linear(d_model, d_model, bias=False)) if presence else None
+        )
 
     def forward(self, node_history: torch.Tensor, coordinates: torch.Tensor) -> torch.Tensor:
         """(B, K, H', F) history and (B, K, 2) coordinates to (B, K, H', d) embeddings."""
-        n_slots = node_history.shape[2]
-        parts = [
-            self.gp(node_history[..., : self.gp_features]),
-            self.coordinates(coordinates).unsqueeze(2).expand(-1, -1, n_slots, -1),
-        ]
+        embedded = self.gp(node_history[..., : self.gp_features]) + self.coordinates(coordinates).unsqueeze(2)
         if self.presence_flag is not None:
-            parts.append(self.presence_flag(node_history[..., self.gp_features :]))
-        return self.project(torch.relu(torch.cat(parts, dim=-1)))
+            embedded = embedded + self.presence_flag(node_history[..., self.gp_features :])
+        return embedded
 
 
 class TemporalEncoder(nn.Module):

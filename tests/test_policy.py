@@ -1,0 +1,158 @@
+"""CompassPolicy: what the actor and the critic see, masking, team-grouped encoding, ablations, bad input."""
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.utils import obs_as_tensor
+
+from compass_sb3 import make_vec_env
+from compass_sb3.policies import CompassPolicy
+
+SMALL = dict(n_nodes=30, k_neighbors=6, n_agents=3, n_targets=2, budget=6)
+TINY_NET = dict(d_model=32, n_heads=2)
+
+
+def constant_lr(_progress: float) -> float:
+    return 1e-3
+
+
+@pytest.fixture(scope="module")
+def vec_env():
+    env = make_vec_env(2, SMALL, seed=0)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def batch(vec_env):
+    """Observations of two env copies after a few steps: 2 teams of 3 agents, as the vec env lays them out."""
+    obs = vec_env.reset()
+    for _ in range(3):
+        obs, *_ = vec_env.step(np.array([np.flatnonzero(mask)[0] for mask in obs["action_mask"]]))
+    return obs_as_tensor(obs, "cpu")
+
+
+def make_policy(vec_env, **kwargs):
+    torch.manual_seed(0)
+    return CompassPolicy(vec_env.observation_space, vec_env.action_space, constant_lr, **{**TINY_NET, **kwargs})
+
+
+def with_key(batch, key, value):
+    return {**batch, key: value}
+
+
+def test_actor_ignores_state_and_critic_reads_it(vec_env, batch):
+    policy = make_policy(vec_env)
+    other_state = batch["state"] + torch.randn_like(batch["state"])
+    with torch.no_grad():
+        logits, values = policy.logits_and_values(batch)
+        other_logits, other_values = policy.logits_and_values(with_key(batch, "state", other_state))
+    torch.testing.assert_close(logits, other_logits, rtol=0, atol=0)
+    assert (values - other_values).abs().min() > 1e-6
+
+
+def test_decentralized_critic_ignores_state(vec_env, batch):
+    policy = make_policy(vec_env, centralized_critic=False)
+    with torch.no_grad():
+        _, values = policy.logits_and_values(batch)
+        _, other = policy.logits_and_values(with_key(batch, "state", batch["state"] * 0 + 5.0))
+    torch.testing.assert_close(values, other, rtol=0, atol=0)
+
+
+def test_masked_moves_are_never_sampled(vec_env, batch):
+    policy = make_policy(vec_env)
+    mask = batch["action_mask"]
+    with torch.no_grad():
+        distribution = policy.get_distribution(batch)
+        samples = torch.stack([distribution.get_actions() for _ in range(500)])
+    chosen_mask = mask.gather(1, samples.T.long())
+    assert torch.all(chosen_mask == 1)
+    probabilities = distribution.distribution.probs
+    assert torch.all(probabilities[mask == 0] == 0)
+    torch.testing.assert_close(probabilities.sum(1), torch.ones(len(mask)))
+    assert torch.isfinite(distribution.entropy()).all()
+
+
+def test_team_grouping_gives_the_same_outputs_as_encoding_each_agent(vec_env, batch):
+    policy = make_policy(vec_env)
+    assert policy.team_groups(batch) == SMALL["n_agents"]
+    with torch.no_grad():
+        grouped_logits, grouped_values = policy.logits_and_values(batch)
+        single = [policy.logits_and_values({k: v[i : i + 1] for k, v in batch.items()}) for i in range(len(batch["state"]))]
+    torch.testing.assert_close(grouped_logits, torch.cat([logits for logits, _ in single]), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(grouped_values, torch.cat([values for _, values in single]), rtol=1e-5, atol=1e-5)
+
+
+def test_groups_that_differ_are_not_merged(vec_env, batch):
+    policy = make_policy(vec_env)
+    shuffled = {key: value[[0, 3, 1, 4, 2, 5]] for key, value in batch.items()}
+    assert policy.team_groups(shuffled) == 1
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [
+        dict(presence=False),
+        dict(spatial_attention=False),
+        dict(temporal_attention=False),
+        dict(share_parameters=False, centralized_critic=False),
+    ],
+    ids=["no-presence", "no-spatial-attention", "no-temporal-attention", "stamp-star"],
+)
+def test_ablations_build_and_give_valid_distributions(vec_env, batch, variant):
+    policy = make_policy(vec_env, **variant)
+    with torch.no_grad():
+        actions, values, log_prob = policy(batch)
+    assert torch.all(batch["action_mask"].gather(1, actions[:, None].long()) == 1)
+    assert values.shape == (len(actions), 1) and torch.isfinite(log_prob).all()
+    reference = make_policy(vec_env)
+    assert sum(p.numel() for p in policy.parameters()) != sum(p.numel() for p in reference.parameters())
+
+
+def test_unshared_parameters_give_each_agent_its_own_network(vec_env, batch):
+    policy = make_policy(vec_env, share_parameters=False)
+    assert len(policy.networks) == SMALL["n_agents"]
+    with torch.no_grad():
+        logits, _ = policy.logits_and_values(batch)
+        for parameter in policy.networks[1].parameters():
+            parameter.add_(1.0)
+        changed, _ = policy.logits_and_values(batch)
+    agent_id = batch["agent_id"].reshape(-1)
+    rows_of_1 = agent_id == 1
+    torch.testing.assert_close(logits[~rows_of_1], changed[~rows_of_1], rtol=0, atol=0)
+    assert not torch.allclose(logits[rows_of_1], changed[rows_of_1])
+
+
+def test_layout_errors_name_what_is_wrong(vec_env):
+    action_space = vec_env.action_space
+    with pytest.raises(ValueError, match="Dict observation"):
+        CompassPolicy(spaces.Box(0, 1, (3,)), action_space, constant_lr)
+    partial = spaces.Dict({k: v for k, v in vec_env.observation_space.spaces.items() if k != "state"})
+    with pytest.raises(ValueError, match="lacks \\['state'\\]"):
+        CompassPolicy(partial, action_space, constant_lr)
+    wrong_graph = spaces.Dict({**vec_env.observation_space.spaces, "node_graph": spaces.Box(0, 1, (30, 7))})
+    with pytest.raises(ValueError, match="node_graph"):
+        CompassPolicy(wrong_graph, action_space, constant_lr)
+    with pytest.raises(ValueError, match="action_space"):
+        CompassPolicy(vec_env.observation_space, spaces.Discrete(3), constant_lr)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(d_model=30, n_heads=4), "divisible"),
+        (dict(d_model=0), "d_model"),
+        (dict(n_layers=0), "n_layers"),
+        (dict(ff_dim=-1), "ff_dim"),
+        (dict(use_sde=True), "use_sde"),
+    ],
+)
+def test_bad_sizes_fail_at_construction(vec_env, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        CompassPolicy(vec_env.observation_space, vec_env.action_space, constant_lr, **kwargs)
+
+
+def test_unknown_keyword_is_named(vec_env):
+    with pytest.raises(TypeError, match="d_modle"):
+        CompassPolicy(vec_env.observation_space, vec_env.action_space, constant_lr, d_modle=64)

@@ -1,0 +1,190 @@
+"""CompassPPO: curriculum, learning-rate decay, team minibatches and statistics, save/load, acting, learning."""
+
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from compass_sb3 import CompassPPO, make_vec_env
+from compass_sb3.buffers import TeamDictRolloutBuffer
+from compass_sb3.curriculum import LinearCurriculum, TeamRewardWrapper
+from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.ppo import ExponentialSchedule
+
+SMALL = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=5)
+TINY_NET = dict(d_model=32, n_heads=2)
+
+
+def tiny_model(vec_env, **kwargs):
+    defaults = dict(n_steps=5, batch_size=10, n_epochs=1, seed=0, policy_kwargs=TINY_NET)
+    return CompassPPO("CompassPolicy", vec_env, **{**defaults, **kwargs})
+
+
+def test_paper_curriculum_weights():
+    curriculum = LinearCurriculum()
+    assert curriculum.weights(0.0) == pytest.approx((3.0, 0.1, 0.05))
+    assert curriculum.weights(0.5) == pytest.approx((2.25, 0.25, 0.075))
+    assert curriculum.weights(1.0) == pytest.approx((1.5, 0.4, 0.1))
+    assert curriculum.weights(7.0) == curriculum.weights(1.0)
+
+
+def test_team_reward_wrapper_recombines_the_terms_and_reports_team_episodes():
+    weights = (2.0, 0.5, 0.25)
+    vec_env = TeamRewardWrapper(make_vec_env(2, SMALL, seed=0), agents_per_env=2, weights=weights)
+    obs = vec_env.reset()
+    total = np.zeros(2)
+    for _ in range(SMALL["budget"]):
+        obs, rewards, dones, infos = vec_env.step(np.array([np.flatnonzero(m)[0] for m in obs["action_mask"]]))
+        expected = [2.0 * i["info_gain"] - 0.5 * i["coverage_penalty"] - 0.25 * i["path_penalty"] for i in infos]
+        np.testing.assert_allclose(rewards, expected, rtol=1e-6)
+        total += rewards[::2]
+    assert dones.all()
+    episodes = [infos[0]["team_episode"], infos[2]["team_episode"]]
+    assert "team_episode" not in infos[1] and "team_episode" not in infos[3]
+    np.testing.assert_allclose([e["return"] for e in episodes], total, rtol=1e-5)
+    assert all(e["length"] == SMALL["budget"] for e in episodes)
+
+
+def test_learning_rate_decays_exponentially():
+    schedule = ExponentialSchedule(1e-4, 0.1)
+    assert schedule(1.0) == pytest.approx(1e-4)
+    assert schedule(0.5) == pytest.approx(1e-4 * 0.1**0.5)
+    assert schedule(0.0) == pytest.approx(1e-5)
+    model = tiny_model(make_vec_env(1, SMALL, seed=0), learning_rate=1e-3, lr_decay=0.5)
+    assert model.lr_schedule(0.0) == pytest.approx(5e-4)
+
+
+def test_minibatches_hold_whole_teams():
+    vec_env = make_vec_env(3, SMALL, seed=0)
+    model = tiny_model(vec_env)
+    assert isinstance(model.rollout_buffer, TeamDictRolloutBuffer)
+    model.learn(30)
+    old_values = []
+    for samples in model.rollout_buffer.get(10):
+        assert model.policy.team_groups(samples.observations) == SMALL["n_agents"]
+        old_values.append(samples.old_values)
+    # Every sample comes exactly once per epoch.
+    np.testing.assert_array_equal(np.sort(torch.cat(old_values).numpy()), np.sort(model.rollout_buffer.values.ravel()))
+
+
+def test_defaults_follow_the_paper_and_run_on_one_cpu_thread():
+    model = CompassPPO("CompassPolicy", make_vec_env(1, SMALL, seed=0), batch_size=10)
+    assert (model.gamma, model.gae_lambda, model.n_steps) == (0.99, 0.95, 100)
+    assert model.clip_range(1.0) == 0.2 and model.lr_schedule(1.0) == pytest.approx(1e-4)
+    assert model.device.type == "cpu" and torch.get_num_threads() == 1
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(batch_size=9), "batch_size"),
+        (dict(lr_decay=0.0), "lr_decay"),
+        (dict(curriculum_steps=0), "curriculum_steps"),
+        (dict(reward_weights=(1.0, -1.0, 0.0)), "reward_weights"),
+        (dict(torch_threads=0), "torch_threads"),
+    ],
+)
+def test_bad_hyperparameters_fail_at_construction(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        tiny_model(make_vec_env(1, SMALL, seed=0), **kwargs)
+
+
+@pytest.mark.parametrize(
+    "policy_kwargs",
+    [
+        dict(presence=False),
+        dict(spatial_attention=False),
+        dict(temporal_attention=False),
+        dict(share_parameters=False, centralized_critic=False),
+    ],
+    ids=["no-presence", "no-spatial-attention", "no-temporal-attention", "stamp-star"],
+)
+def test_ablation_variants_train_one_iteration(policy_kwargs):
+    model = tiny_model(make_vec_env(2, SMALL, seed=0), policy_kwargs={**TINY_NET, **policy_kwargs})
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(20)
+    assert model.num_timesteps == 20
+    assert any(not torch.equal(b, p) for b, p in zip(before, model.policy.parameters(), strict=True))
+
+
+def test_save_load_round_trip(tmp_path):
+    vec_env = make_vec_env(2, SMALL, seed=0)
+    model = tiny_model(vec_env, curriculum_steps=1234, lr_decay=0.3, policy_kwargs={**TINY_NET, "presence": False})
+    model.learn(20)
+    model.save(tmp_path / "model.zip")
+    loaded = CompassPPO.load(tmp_path / "model.zip")
+    assert (loaded.curriculum_steps, loaded.lr_decay, loaded.team_size) == (1234, 0.3, 2)
+    assert loaded.policy.presence is False and loaded.policy.d_model == 32
+    obs = vec_env.reset()
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+
+
+def test_act_moves_every_agent_of_a_pettingzoo_env():
+    model = tiny_model(make_vec_env(1, SMALL, seed=0))
+    env = persistent_monitoring_v0.parallel_env(**SMALL)
+    observations, _ = env.reset(seed=3)
+    while env.agents:
+        actions = model.act(observations)
+        assert set(actions) == set(env.agents)
+        assert all(observations[agent]["action_mask"][action] == 1 for agent, action in actions.items())
+        observations, *_ = env.step(actions)
+
+
+def test_tensorboard_gets_team_statistics(tmp_path):
+    model = tiny_model(make_vec_env(2, SMALL, seed=0), tensorboard_log=str(tmp_path))
+    model.learn(40)
+    (run,) = tmp_path.iterdir()
+    assert run.name == "CompassPPO_1"
+    events = EventAccumulator(str(run))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    expected = {"compass/team_return", "compass/info_gain", "compass/coverage_penalty", "compass/path_penalty"}
+    expected |= {"compass/alpha_info", "compass/alpha_cov", "compass/alpha_path", "compass/avg_unc", "compass/jsd"}
+    expected |= {"compass/rmse", "compass/min_visits", "compass/avg_visits", "rollout/ep_rew_mean", "train/value_loss"}
+    assert expected <= tags
+    assert events.Scalars("compass/alpha_info")[-1].value < 3.0
+
+
+def team_return(act, seeds, env_kwargs):
+    """Mean team return (env weights: the paper's final ones) and its standard error over ``seeds``."""
+    returns = []
+    for seed in seeds:
+        env = persistent_monitoring_v0.parallel_env(**env_kwargs)
+        observations, _ = env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        total = 0.0
+        while env.agents:
+            observations, rewards, *_ = env.step(act(observations, rng))
+            total += rewards["agent_0"]
+        returns.append(total)
+    return np.mean(returns), np.std(returns) / np.sqrt(len(returns))
+
+
+def test_a_short_training_run_beats_a_random_policy():
+    env_kwargs = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=20)
+    seeds = range(1000, 1040)  # evaluation seeds, never trained on (training uses seed 0 + copy index)
+    model = CompassPPO(
+        "CompassPolicy",
+        make_vec_env(8, env_kwargs, seed=0),
+        n_steps=20,
+        batch_size=80,
+        learning_rate=3e-4,
+        lr_decay=1.0,
+        curriculum=False,
+        seed=0,
+        policy_kwargs=TINY_NET,
+    )
+
+    def random_policy(observations, rng):
+        return {agent: int(rng.choice(np.flatnonzero(obs["action_mask"]))) for agent, obs in observations.items()}
+
+    def learned_policy(observations, rng):
+        return model.act(observations, deterministic=False)
+
+    untrained, untrained_se = team_return(learned_policy, seeds, env_kwargs)
+    model.learn(12_800)
+    trained, trained_se = team_return(learned_policy, seeds, env_kwargs)
+    random, random_se = team_return(random_policy, seeds, env_kwargs)
+    # Measured: random 3.47 +- 0.13, trained 4.08 +- 0.10 after 10k steps. A broken gradient stays near untrained.
+    assert trained > random + 0.3 and trained > untrained + 0.3, (trained, random, untrained)
+    assert trained - random > 2 * np.hypot(trained_se, random_se)

@@ -79,7 +79,8 @@ def test_team_grouping_gives_the_same_outputs_as_encoding_each_agent(vec_env, ba
     assert policy.team_groups(batch) == SMALL["n_agents"]
     with torch.no_grad():
         grouped_logits, grouped_values = policy.logits_and_values(batch)
-        single = [policy.logits_and_values({k: v[i : i + 1] for k, v in batch.items()}) for i in range(len(batch["state"]))]
+        rows = range(len(batch["state"]))
+        single = [policy.logits_and_values({k: v[i : i + 1] for k, v in batch.items()}) for i in rows]
     torch.testing.assert_close(grouped_logits, torch.cat([logits for logits, _ in single]), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(grouped_values, torch.cat([values for _, values in single]), rtol=1e-5, atol=1e-5)
 

@@ -58,10 +58,11 @@ class _CopyFactory:
 
     def __call__(self) -> _SeededMarkovVectorEnv:
         if self.single_thread:
-            # Worker processes share two cores; several BLAS threads each only stall one another (SPEC section 5).
+            # Worker processes share the cores; several BLAS threads each only stall one another (SPEC section 5).
+            # Only BLAS: touching OpenMP (torch's) in a forked child can deadlock.
             from threadpoolctl import threadpool_limits
 
-            threadpool_limits(1)
+            threadpool_limits(1, user_api="blas")
         return _SeededMarkovVectorEnv(self.env_fn(), self.seed_offset)
 
 

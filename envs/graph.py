@@ -15,6 +15,9 @@ LAPLACIAN_ENCODING_DIM = 32
 # Resampling gives up after this many graphs that are disconnected or have too high a degree. With K >= 30 and
 # k = 10 fewer than a quarter of the graphs are rejected (measured), so reaching this bound means bad parameters.
 MAX_GRAPH_TRIES = 1000
+# Graphs an env draws at construction to check that k_neighbors can connect n_nodes at all (below about log K it
+# cannot), so that the error comes at construction rather than at the first reset.
+FEASIBILITY_TRIES = 20
 
 
 @dataclass(frozen=True)
@@ -71,13 +74,16 @@ def laplacian_encoding(adjacency: np.ndarray, dim: int = LAPLACIAN_ENCODING_DIM)
     return encoding
 
 
-def sample_knn_graph(rng: np.random.Generator, n_nodes: int, k_neighbors: int) -> Graph:
+def sample_knn_graph(
+    rng: np.random.Generator, n_nodes: int, k_neighbors: int, max_tries: int = MAX_GRAPH_TRIES
+) -> Graph:
     """Sample ``n_nodes`` uniform nodes and join each to its ``k_neighbors`` nearest (edges made symmetric).
 
-    Graphs that are disconnected, or whose maximum degree exceeds :func:`max_degree`, are resampled.
+    Graphs that are disconnected, or whose maximum degree exceeds :func:`max_degree`, are resampled, at most
+    ``max_tries`` times (then ``RuntimeError``).
     """
     cap = max_degree(n_nodes, k_neighbors)
-    for _ in range(MAX_GRAPH_TRIES):
+    for _ in range(max_tries):
         positions = rng.random((n_nodes, 2))
         _, nearest = cKDTree(positions).query(positions, k_neighbors + 1)
         adjacency = np.zeros((n_nodes, n_nodes), dtype=bool)
@@ -93,9 +99,18 @@ def sample_knn_graph(rng: np.random.Generator, n_nodes: int, k_neighbors: int) -
         distances = shortest_path(weights, method="D", directed=False)
         return _build_graph(positions, adjacency, distances, cap)
     raise RuntimeError(
-        f"no connected graph with maximum degree <= {cap} in {MAX_GRAPH_TRIES} samples "
+        f"no connected graph with maximum degree <= {cap} in {max_tries} samples "
         f"(n_nodes={n_nodes}, k_neighbors={k_neighbors})"
     )
+
+
+def graph_is_feasible(n_nodes: int, k_neighbors: int, tries: int = FEASIBILITY_TRIES) -> bool:
+    """Whether a connected graph of this size turns up within ``tries`` samples (a fixed seed, so repeatable)."""
+    try:
+        sample_knn_graph(np.random.default_rng(0), n_nodes, k_neighbors, max_tries=tries)
+    except RuntimeError:
+        return False
+    return True
 
 
 def _build_graph(positions: np.ndarray, adjacency: np.ndarray, distances: np.ndarray, cap: int) -> Graph:

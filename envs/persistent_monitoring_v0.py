@@ -82,7 +82,14 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from compass_sb3.envs.belief import TargetBeliefs
-from compass_sb3.envs.graph import LAPLACIAN_ENCODING_DIM, Graph, max_degree, sample_knn_graph
+from compass_sb3.envs.graph import (
+    FEASIBILITY_TRIES,
+    LAPLACIAN_ENCODING_DIM,
+    Graph,
+    graph_is_feasible,
+    max_degree,
+    sample_knn_graph,
+)
 from compass_sb3.envs.history import PooledHistory, to_dtype
 from compass_sb3.envs.metrics import belief_metrics, metric_grid
 from compass_sb3.envs.rendering import Scene, draw, map_grid
@@ -235,6 +242,13 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.track_metrics = track_metrics
         self.render_mode = render_mode
         self.render_target = render_target
+
+        _require(
+            "k_neighbors",
+            k_neighbors,
+            graph_is_feasible(n_nodes, k_neighbors),
+            f"large enough to connect {n_nodes} nodes (no connected graph in {FEASIBILITY_TRIES} samples)",
+        )
 
         self.possible_agents = [f"agent_{m}" for m in range(n_agents)]
         self.agents: list[str] = []
@@ -416,7 +430,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             action = np.asarray(actions[agent])
             if action.size != 1 or action.dtype.kind not in "iu":
                 raise ValueError(f"action of {agent} must be one integer, got {actions[agent]!r}")
-            a = int(action)
+            a = int(action.reshape(()))
             node = self.agent_nodes[m]
             if not (0 <= a < self.n_actions) or not self.graph.neighbor_mask[node, a]:
                 valid = np.flatnonzero(self.graph.neighbor_mask[node]).tolist()

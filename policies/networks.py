@@ -26,10 +26,11 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Ten
 
 
 class InputProjection(nn.Module):
-    """Per-component linear embeddings of a history frame (GP features, presence, coordinates), then one projection.
+    """Per-component embeddings of a history frame (GP features, presence, coordinates), summed into one.
 
-    The final projection of the concatenated embeddings is written as a sum of per-component projections (the same
-    linear map), so that the coordinates, which do not change over the history, are embedded once per node.
+    The paper embeds each component by its own projection and projects the concatenation; written as a sum of
+    per-component projections (the same linear map), the coordinates, which do not change over the history, are
+    embedded once per node.
 
     :param layout: the observation layout
     :param d_model: embedding size
@@ -41,9 +42,8 @@ class InputProjection(nn.Module):
         self.gp_features = layout.gp_features
         self.gp = nn.Sequential(nn.Linear(layout.gp_features, d_model), nn.ReLU(), nn.Linear(d_model, d_model))
         self.coordinates = nn.Sequential(nn.Linear(2, d_model), nn.ReLU(), nn.Linear(d_model, d_model, bias=False))
-        self.presence_flag = (
-            nn.Sequential(nn.Linear(1, d_model), nn.ReLU(), nn.Linear(d_model, d_model, bias=False)) if presence else None
-        )
+        # A scalar in [0, 1] (pooled 0/1 flags): a linear embedding suffices and costs K * H' * d, not K * H' * d^2.
+        self.presence_flag = nn.Linear(1, d_model, bias=False) if presence else None
 
     def forward(self, node_history: torch.Tensor, coordinates: torch.Tensor) -> torch.Tensor:
         """(B, K, H', F) history and (B, K, 2) coordinates to (B, K, H', d) embeddings."""
@@ -56,6 +56,9 @@ class InputProjection(nn.Module):
 class TemporalEncoder(nn.Module):
     """Attention of each node's newest pooled step (query) over its pooled history (keys and values).
 
+    Multi-head attention with one query per node, written out (a few short einsums): for sequences of H' = 4 slots
+    this is several times faster on CPU than ``nn.MultiheadAttention``'s fused kernel (measured).
+
     :param d_model: embedding size
     :param n_heads: attention heads
     :param attention: False gives the "No TemporalAttn" ablation: a uniform average over the valid history
@@ -63,19 +66,27 @@ class TemporalEncoder(nn.Module):
 
     def __init__(self, d_model: int, n_heads: int, attention: bool) -> None:
         super().__init__()
-        self.attention = nn.MultiheadAttention(d_model, n_heads, batch_first=True) if attention else None
+        self.n_heads = n_heads
+        self.attention = attention
+        if attention:
+            self.query = nn.Linear(d_model, d_model)
+            self.key_value = nn.Linear(d_model, 2 * d_model)
+            self.out = nn.Linear(d_model, d_model)
         self.norm = nn.LayerNorm(d_model)
 
     def forward(self, history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
         """(B, K, H', d) embeddings and (B, H') validity to (B, K, d)."""
-        batch, n_nodes, n_slots, d_model = history.shape
-        if self.attention is None:
+        if not self.attention:
             return self.norm(masked_mean(history, history_mask[:, None, :, None], dim=2))
-        sequence = history.reshape(batch * n_nodes, n_slots, d_model)
-        query = sequence[:, -1:]
-        padding = (history_mask < 0.5).repeat_interleave(n_nodes, dim=0)
-        fused, _ = self.attention(query, sequence, sequence, key_padding_mask=padding, need_weights=False)
-        return self.norm(query + fused).reshape(batch, n_nodes, d_model)
+        batch, n_nodes, n_slots, d_model = history.shape
+        head_dim = d_model // self.n_heads
+        newest = history[:, :, -1]
+        query = self.query(newest).reshape(batch, n_nodes, self.n_heads, head_dim)
+        key, value = self.key_value(history).reshape(batch, n_nodes, n_slots, 2, self.n_heads, head_dim).unbind(3)
+        scores = torch.einsum("bkhe,bkshe->bkhs", query, key) * head_dim**-0.5
+        scores = scores.masked_fill(history_mask[:, None, None, :] < 0.5, float("-inf"))
+        fused = torch.einsum("bkhs,bkshe->bkhe", scores.softmax(-1), value).reshape(batch, n_nodes, d_model)
+        return self.norm(newest + self.out(fused))
 
 
 class NeighbourMeanPooling(nn.Module):

@@ -1,0 +1,433 @@
+"""Wall-clock cost of ``CompassPolicy`` decisions and of ``CompassPPO`` training, and the memory they take.
+
+Three sections, every process held to one BLAS/OpenMP/torch thread:
+
+1. **One team decision** at K = 200, M = 3, N = 8 (env defaults otherwise, training mode ``track_metrics=False``),
+   on real observations of ``persistent_monitoring_v0`` episodes driven by the policy's own deterministic actions
+   (the env step runs outside the timed regions). Per decision it times
+
+   - ``model.act(observations)``: all M agents in one call (stacking, ``predict``, the returned dict),
+   - the raw forward ``model.policy(obs_tensor)`` under ``torch.no_grad()`` on the team batch (M rows, one team:
+     ``team_groups`` returns M, so the encoder runs once),
+   - ``policy.logits_and_values`` on the team batch (grouped),
+   - ``policy.logits_and_values`` on a batch of the same shape whose rows come from M different env steps (agent
+     ``j`` of the decision ``j`` steps back), so that ``team_groups`` returns 1 and the encoder runs M times,
+   - ``policy.logits_and_values`` on the team batch itself with the grouping switched off (``team_groups`` forced to
+     1 on the instance), which also checks that grouped and ungrouped outputs agree.
+
+   Medians are reported with the ungrouped / grouped ratios.
+2. **Training throughput** of ``CompassPPO("CompassPolicy", make_vec_env(n_envs=16, ...), seed=0)`` with its
+   defaults (n_steps=100, batch_size=240, n_epochs=4): ``learn`` for two iterations, split by an SB3 callback into
+   rollout (``_on_rollout_start`` to ``_on_rollout_end``) and update (rollout end to the next rollout start, or to
+   the end of ``learn``). Rates count agent steps (``n_steps * num_envs`` per iteration, ``num_envs = n_envs * M``).
+   The first iteration includes the warm-up; the second is the steady state.
+3. **Memory**: the process's peak RSS (``ru_maxrss``) after training (and of its worker processes, if any), and the
+   storage of the rollout buffer (every observation array plus actions, rewards, returns, values, log_probs,
+   advantages, episode_starts).
+
+The 1-minute load average is printed before and after, to show whether the machine was busy. The default run takes
+about two to three minutes on 2 cores.
+
+Run from the repository root::
+
+    python benchmarks/bench_policy.py
+    python benchmarks/bench_policy.py --decisions 200 --n-envs 16 --n-steps 100 --n-epochs 4 --batch-size 240
+    python benchmarks/bench_policy.py --num-cpus 2
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread per process; this must happen before numpy (or anything importing it) is loaded.
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_variable] = "1"
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import resource  # noqa: E402
+import time  # noqa: E402
+from collections import deque  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+import stable_baselines3  # noqa: E402
+import torch  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+from compass_sb3 import make_vec_env  # noqa: E402
+from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
+from compass_sb3.ppo import CompassPPO  # noqa: E402
+
+N_NODES = 200
+N_AGENTS = 3
+N_TARGETS = 8
+ENV_KWARGS = dict(n_nodes=N_NODES, n_agents=N_AGENTS, n_targets=N_TARGETS)
+# About 200 timed team decisions: 7 episodes of the default budget of 30 steps give 210.
+DEFAULT_DECISIONS = 200
+# Untimed decisions before measuring (imports, allocator, torch kernel selection).
+WARMUP_DECISIONS = 10
+# Episode seeds of the decision section start here (the warm-up uses the first one).
+DECISION_SEED = 0
+# The training configuration: CompassPPO's defaults, 16 env copies, two learn iterations.
+DEFAULT_N_ENVS = 16
+DEFAULT_N_STEPS = 100
+DEFAULT_N_EPOCHS = 4
+DEFAULT_BATCH_SIZE = 240
+DEFAULT_NUM_CPUS = 0
+TRAIN_ITERATIONS = 2
+TRAIN_SEED = 0
+# A vector env of one copy for the decision section's model (its rollout buffer is never filled).
+DECISION_MODEL_N_ENVS = 1
+TORCH_THREADS = 1
+NS_PER_MS = 1e6
+NS_PER_S = 1e9
+BYTES_PER_MB = 2**20
+# ru_maxrss is in KiB on Linux.
+MAXRSS_BYTES = 1024
+CPUINFO_PATH = "/proc/cpuinfo"
+BUFFER_ARRAYS = ("actions", "rewards", "returns", "values", "log_probs", "advantages", "episode_starts")
+
+Observations = dict[str, dict[str, np.ndarray]]
+
+
+# ------------------------------------------------------------------------------------------- one team decision
+@dataclass
+class DecisionTimings:
+    """Raw timings (nanoseconds) of the decision section, and the largest grouped/ungrouped output difference."""
+
+    act_ns: list[int] = field(default_factory=list)
+    forward_ns: list[int] = field(default_factory=list)
+    grouped_ns: list[int] = field(default_factory=list)
+    mixed_ns: list[int] = field(default_factory=list)
+    forced_ns: list[int] = field(default_factory=list)
+    max_logit_diff: float = 0.0
+    max_value_diff: float = 0.0
+
+    @staticmethod
+    def median_ms(values: list[int]) -> float:
+        """Median of ``values`` in milliseconds (NaN when empty)."""
+        return float(np.median(values)) / NS_PER_MS if values else float("nan")
+
+
+def team_batch(observations: Observations) -> dict[str, np.ndarray]:
+    """The M agents' observations stacked in agent order, as ``CompassPPO.act`` stacks them."""
+    agents = list(observations)
+    return {key: np.stack([observations[agent][key] for agent in agents]) for key in observations[agents[0]]}
+
+
+def mixed_batch(history: deque[Observations]) -> dict[str, np.ndarray]:
+    """Row ``j``: agent ``j``'s observation ``j`` decisions back (``history[-1]`` is now); no two rows share nodes."""
+    agents = list(history[-1])
+    rows = [history[-1 - j][agent] for j, agent in enumerate(agents)]
+    return {key: np.stack([row[key] for row in rows]) for key in rows[0]}
+
+
+def timed_ns(function: Callable[[], Any]) -> tuple[int, Any]:
+    """Run ``function()`` once; its wall time (ns) and its result."""
+    start = time.perf_counter_ns()
+    result = function()
+    return time.perf_counter_ns() - start, result
+
+
+def time_forwards(model: CompassPPO, history: deque[Observations], timings: DecisionTimings | None) -> None:
+    """Time the raw forwards on the newest team batch and on the mixed batch; record unless ``timings`` is None."""
+    policy = model.policy
+    obs_tensor, _ = policy.obs_to_tensor(team_batch(history[-1]))
+    mixed_tensor, _ = policy.obs_to_tensor(mixed_batch(history)) if len(history) == N_AGENTS else (None, None)
+    with torch.no_grad():
+        if policy.team_groups(obs_tensor) != N_AGENTS:
+            raise RuntimeError("the team batch is not grouped: the M agents' node tensors differ")
+        forward_ns, _ = timed_ns(lambda: policy(obs_tensor, deterministic=True))
+        grouped_ns, (logits, values) = timed_ns(lambda: policy.logits_and_values(obs_tensor))
+        policy.team_groups = lambda obs: 1  # instance attribute: the same batch, one encoding per row
+        try:
+            forced_ns, (forced_logits, forced_values) = timed_ns(lambda: policy.logits_and_values(obs_tensor))
+        finally:
+            del policy.team_groups
+        mixed_ns = None
+        if mixed_tensor is not None:
+            if policy.team_groups(mixed_tensor) != 1:
+                raise RuntimeError("the mixed batch is grouped: rows of different env steps share node tensors")
+            mixed_ns, _ = timed_ns(lambda: policy.logits_and_values(mixed_tensor))
+    if timings is None:
+        return
+    timings.forward_ns.append(forward_ns)
+    timings.grouped_ns.append(grouped_ns)
+    timings.forced_ns.append(forced_ns)
+    if mixed_ns is not None:
+        timings.mixed_ns.append(mixed_ns)
+    valid = obs_tensor["action_mask"] > 0.5  # masked logits are the same constant either way
+    timings.max_logit_diff = max(timings.max_logit_diff, float((logits - forced_logits)[valid].abs().max()))
+    timings.max_value_diff = max(timings.max_value_diff, float((values - forced_values).abs().max()))
+
+
+def benchmark_decisions(n_decisions: int) -> DecisionTimings:
+    """Time ``n_decisions`` team decisions (after ``WARMUP_DECISIONS`` untimed ones) of a freshly built model."""
+    vec_env = make_vec_env(n_envs=DECISION_MODEL_N_ENVS, env_kwargs=ENV_KWARGS, seed=TRAIN_SEED)
+    model = CompassPPO("CompassPolicy", vec_env, seed=TRAIN_SEED, torch_threads=TORCH_THREADS)
+    model.policy.set_training_mode(False)
+    env = persistent_monitoring_v0.parallel_env(**ENV_KWARGS, track_metrics=False)
+    timings = DecisionTimings()
+    seed = DECISION_SEED
+    done = -WARMUP_DECISIONS
+    while done < n_decisions:
+        observations, _ = env.reset(seed=seed)
+        seed += 1
+        history: deque[Observations] = deque(maxlen=N_AGENTS)  # mixed batches stay within one episode
+        while env.agents and done < n_decisions:
+            record = timings if done >= 0 else None
+            history.append(observations)
+            act_ns, actions = timed_ns(lambda obs=observations: model.act(obs, deterministic=True))
+            time_forwards(model, history, record)
+            if record is not None:
+                record.act_ns.append(act_ns)
+            observations, *_ = env.step(actions)
+            done += 1
+    env.close()
+    vec_env.close()
+    return timings
+
+
+def decision_table(t: DecisionTimings) -> str:
+    """The decision section as a Markdown table."""
+    grouped = t.median_ms(t.grouped_ns)
+    rows = [
+        ("`model.act(observations)` (M agents, one call)", t.act_ns, ""),
+        ("`model.policy(obs_tensor)`, team batch (grouped)", t.forward_ns, ""),
+        ("`logits_and_values`, team batch (grouped, 1 encoding)", t.grouped_ns, "1.00x"),
+        ("`logits_and_values`, rows of M different steps (ungrouped, M encodings)", t.mixed_ns,
+         f"{t.median_ms(t.mixed_ns) / grouped:.2f}x"),
+        ("`logits_and_values`, team batch, grouping forced off (M encodings)", t.forced_ns,
+         f"{t.median_ms(t.forced_ns) / grouped:.2f}x"),
+    ]  # fmt: skip
+    lines = [
+        f"| call (K={N_NODES}, M={N_AGENTS}, N={N_TARGETS}, batch of M rows) | median (ms) | timed calls | / grouped |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, values, ratio in rows:
+        lines.append(f"| {name} | {t.median_ms(values):.3f} | {len(values)} | {ratio} |")
+    return "\n".join(lines)
+
+
+def decision_lines(t: DecisionTimings) -> list[str]:
+    """The gain from encoding once per team, and the grouped/ungrouped agreement."""
+    grouped, mixed, forced = (t.median_ms(v) for v in (t.grouped_ns, t.mixed_ns, t.forced_ns))
+    return [
+        f"Grouped {grouped:.3f} ms, ungrouped {mixed:.3f} ms (different steps) / {forced:.3f} ms (grouping off): "
+        f"ratio {mixed / grouped:.2f}x / {forced / grouped:.2f}x",
+        f"Grouped vs grouping-off outputs, max abs difference: logits {t.max_logit_diff:.2e}, "
+        f"values {t.max_value_diff:.2e}",
+    ]
+
+
+# --------------------------------------------------------------------------------------------------- training
+class PhaseTimer(BaseCallback):
+    """Timestamps (``perf_counter_ns``) of every rollout's start and end, for splitting ``learn`` into phases."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rollout_starts: list[int] = []
+        self.rollout_ends: list[int] = []
+
+    def _on_rollout_start(self) -> None:
+        self.rollout_starts.append(time.perf_counter_ns())
+
+    def _on_rollout_end(self) -> None:
+        self.rollout_ends.append(time.perf_counter_ns())
+
+    def _on_step(self) -> bool:
+        return True
+
+
+@dataclass
+class Iteration:
+    """One learn iteration: its agent steps and its rollout and update wall times (seconds)."""
+
+    agent_steps: int
+    rollout_s: float
+    update_s: float
+
+    @property
+    def total_s(self) -> float:
+        """Rollout plus update time."""
+        return self.rollout_s + self.update_s
+
+
+@dataclass
+class TrainingResult:
+    """The learn iterations, the time before the first rollout, and the trained model (for the memory section)."""
+
+    iterations: list[Iteration]
+    setup_s: float
+    learn_s: float
+    model: CompassPPO
+
+
+def benchmark_training(args: argparse.Namespace) -> TrainingResult:
+    """Build the vector env and model of the chosen config and time ``TRAIN_ITERATIONS`` learn iterations."""
+    vec_env = make_vec_env(n_envs=args.n_envs, env_kwargs=ENV_KWARGS, seed=TRAIN_SEED, num_cpus=args.num_cpus)
+    model = CompassPPO(
+        "CompassPolicy",
+        vec_env,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        n_epochs=args.n_epochs,
+        seed=TRAIN_SEED,
+        torch_threads=TORCH_THREADS,
+    )
+    timer = PhaseTimer()
+    steps_per_iteration = args.n_steps * model.n_envs
+    start = time.perf_counter_ns()
+    model.learn(total_timesteps=TRAIN_ITERATIONS * steps_per_iteration, callback=timer)
+    end = time.perf_counter_ns()
+    next_starts = [*timer.rollout_starts[1:], end]
+    iterations = [
+        Iteration(steps_per_iteration, (r_end - r_start) / NS_PER_S, (u_end - r_end) / NS_PER_S)
+        for r_start, r_end, u_end in zip(timer.rollout_starts, timer.rollout_ends, next_starts, strict=True)
+    ]
+    vec_env.close()
+    return TrainingResult(iterations, (timer.rollout_starts[0] - start) / NS_PER_S, (end - start) / NS_PER_S, model)
+
+
+def training_table(result: TrainingResult) -> str:
+    """The training section as a Markdown table: each iteration, and all of them together."""
+    lines = [
+        "| iterations | agent steps | rollout (s) | update (s) | total (s) | agent-steps/s overall "
+        "| rollout-only agent-steps/s | update-only agent-steps/s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    its = result.iterations
+    labelled = [(f"{i + 1}{' (warm-up)' if i == 0 else ' (steady state)'}", [it]) for i, it in enumerate(its)]
+    labelled.append((f"all {len(its)}", its))
+    for label, group in labelled:
+        steps = sum(it.agent_steps for it in group)
+        rollout = sum(it.rollout_s for it in group)
+        update = sum(it.update_s for it in group)
+        lines.append(
+            f"| {label} | {steps} | {rollout:.2f} | {update:.2f} | {rollout + update:.2f} "
+            f"| {steps / (rollout + update):.0f} | {steps / rollout:.0f} | {steps / update:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------------- memory
+def buffer_mb(model: CompassPPO) -> tuple[float, float]:
+    """Rollout-buffer storage in MB: (observation arrays, observations plus the other arrays)."""
+    buffer = model.rollout_buffer
+    observations = sum(array.nbytes for array in buffer.observations.values())
+    others = sum(getattr(buffer, name).nbytes for name in BUFFER_ARRAYS)
+    return observations / BYTES_PER_MB, (observations + others) / BYTES_PER_MB
+
+
+def peak_rss_mb(who: int) -> float:
+    """Peak resident set size in MB of ``resource.RUSAGE_SELF`` or the largest of ``RUSAGE_CHILDREN``."""
+    return resource.getrusage(who).ru_maxrss * MAXRSS_BYTES / BYTES_PER_MB
+
+
+def memory_table(model: CompassPPO, rss_after_decisions_mb: float) -> str:
+    """The memory section as a Markdown table."""
+    buffer = model.rollout_buffer
+    obs_mb, total_mb = buffer_mb(model)
+    lines = [
+        "| quantity | MB |",
+        "|---|---:|",
+        f"| peak RSS of this process after the decision section | {rss_after_decisions_mb:.1f} |",
+        f"| peak RSS of this process after training | {peak_rss_mb(resource.RUSAGE_SELF):.1f} |",
+        f"| peak RSS of the largest worker process (num_cpus > 1 only) | {peak_rss_mb(resource.RUSAGE_CHILDREN):.1f} |",
+        f"| rollout buffer: observations ({buffer.buffer_size} steps x {buffer.n_envs} envs) | {obs_mb:.1f} |",
+        f"| rollout buffer: observations + {', '.join(BUFFER_ARRAYS)} | {total_mb:.1f} |",
+    ]
+    for key, array in buffer.observations.items():
+        lines.append(f"| &nbsp;&nbsp;`{key}` {array.dtype} {tuple(array.shape)} | {array.nbytes / BYTES_PER_MB:.2f} |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------------- main
+def cpu_model() -> str:
+    """The CPU model name from /proc/cpuinfo (falls back to ``platform.processor()``)."""
+    try:
+        with open(CPUINFO_PATH, encoding="utf-8") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def load_average() -> str:
+    """The 1, 5 and 15 minute load averages."""
+    return ", ".join(f"{load:.2f}" for load in os.getloadavg())
+
+
+def header(args: argparse.Namespace) -> str:
+    """One line with library versions, CPU and the run's settings."""
+    return (
+        f"torch {torch.__version__} | stable-baselines3 {stable_baselines3.__version__} | numpy {np.__version__} | "
+        f"Python {platform.python_version()} | CPU: {cpu_model()} ({os.cpu_count()} logical CPUs) | "
+        f"{TORCH_THREADS} thread | K={N_NODES}, M={N_AGENTS}, N={N_TARGETS}, decisions={args.decisions}, "
+        f"n_envs={args.n_envs}, n_steps={args.n_steps}, n_epochs={args.n_epochs}, batch_size={args.batch_size}, "
+        f"num_cpus={args.num_cpus}"
+    )
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Command-line arguments."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--decisions", type=int, default=DEFAULT_DECISIONS, help="timed team decisions")
+    parser.add_argument("--n-envs", type=int, default=DEFAULT_N_ENVS, help="env copies of the training run")
+    parser.add_argument("--n-steps", type=int, default=DEFAULT_N_STEPS, help="rollout length per env index")
+    parser.add_argument("--n-epochs", type=int, default=DEFAULT_N_EPOCHS, help="epochs over each rollout")
+    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="minibatch size, a multiple of M")
+    parser.add_argument("--num-cpus", type=int, default=DEFAULT_NUM_CPUS, help="make_vec_env worker processes")
+    args = parser.parse_args(argv)
+    for name in ("decisions", "n_envs", "n_steps", "n_epochs", "batch_size"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.batch_size % N_AGENTS:
+        parser.error(f"--batch-size must be a multiple of M = {N_AGENTS}")
+    if args.num_cpus < 0:
+        parser.error("--num-cpus must be >= 0")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the three sections and print the header and one Markdown table per section."""
+    args = parse_args(argv)
+    torch.set_num_threads(TORCH_THREADS)
+    print(header(args))
+    print(f"Load average before (1, 5, 15 min): {load_average()}")
+    start = time.perf_counter()
+    with threadpool_limits(limits=1):
+        decisions = benchmark_decisions(args.decisions)
+        rss_after_decisions_mb = peak_rss_mb(resource.RUSAGE_SELF)
+        print()
+        print("## One team decision")
+        print()
+        print(decision_table(decisions))
+        print()
+        print("\n".join(decision_lines(decisions)))
+        training = benchmark_training(args)
+    print()
+    print(f"## Training throughput ({TRAIN_ITERATIONS} learn iterations)")
+    print()
+    print(training_table(training))
+    print()
+    print(
+        f"Before the first rollout (learn's setup, first reset): {training.setup_s:.2f} s; "
+        f"whole learn call: {training.learn_s:.2f} s"
+    )
+    print()
+    print("## Memory")
+    print()
+    print(memory_table(training.model, rss_after_decisions_mb))
+    print()
+    print(f"Load average after (1, 5, 15 min): {load_average()}; whole benchmark {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -17,8 +17,8 @@ Three sections, every process held to one BLAS/OpenMP/torch thread:
 
    Medians are reported with the ungrouped / grouped ratios.
 2. **Training throughput** of ``CompassPPO("CompassPolicy", make_vec_env(n_envs=16, ...), seed=0)`` with its
-   defaults (n_steps=100, batch_size=240, n_epochs=4): ``learn`` for two iterations, split by an SB3 callback into
-   rollout (``_on_rollout_start`` to ``_on_rollout_end``) and update (rollout end to the next rollout start, or to
+   defaults (n_steps, batch_size and n_epochs read off its signature): ``learn`` for two iterations, split by an
+   SB3 callback into rollout (``_on_rollout_start`` to ``_on_rollout_end``) and update (rollout end to the next rollout start, or to
    the end of ``learn``). Rates count agent steps (``n_steps * num_envs`` per iteration, ``num_envs = n_envs * M``).
    The first iteration includes the warm-up; the second is the steady state.
 3. **Memory**: the process's peak RSS (``ru_maxrss``) after training (and of its worker processes, if any), and the
@@ -44,6 +44,7 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_variable] = "1"
 
 import argparse  # noqa: E402
+import inspect  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
 import time  # noqa: E402
@@ -74,9 +75,10 @@ WARMUP_DECISIONS = 10
 DECISION_SEED = 0
 # The training configuration: CompassPPO's defaults, 16 env copies, two learn iterations.
 DEFAULT_N_ENVS = 16
-DEFAULT_N_STEPS = 100
-DEFAULT_N_EPOCHS = 4
-DEFAULT_BATCH_SIZE = 240
+_PPO_DEFAULTS = inspect.signature(CompassPPO.__init__).parameters
+DEFAULT_N_STEPS = _PPO_DEFAULTS["n_steps"].default
+DEFAULT_N_EPOCHS = _PPO_DEFAULTS["n_epochs"].default
+DEFAULT_BATCH_SIZE = _PPO_DEFAULTS["batch_size"].default
 DEFAULT_NUM_CPUS = 0
 TRAIN_ITERATIONS = 2
 TRAIN_SEED = 0

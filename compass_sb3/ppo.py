@@ -88,7 +88,7 @@ class CompassPPO(PPO):
         lr_decay: float = 0.1,
         n_steps: int = 100,
         batch_size: int = 240,
-        n_epochs: int = 4,
+        n_epochs: int = 3,
         gamma: float = 0.99,
         gae_lambda: float = 0.95,
         clip_range: float | Schedule = 0.2,

@@ -56,8 +56,8 @@ class InputProjection(nn.Module):
 class TemporalEncoder(nn.Module):
     """Attention of each node's newest pooled step (query) over its pooled history (keys and values).
 
-    Multi-head attention with one query per node, written out (a few short einsums): for sequences of H' = 4 slots
-    this is several times faster on CPU than ``nn.MultiheadAttention``'s fused kernel (measured).
+    Multi-head attention with one query per node, written out with broadcasting: for sequences of H' = 4 slots this
+    is several times faster on CPU than ``nn.MultiheadAttention``'s fused kernel or batched matmuls (measured).
 
     :param d_model: embedding size
     :param n_heads: attention heads
@@ -83,9 +83,10 @@ class TemporalEncoder(nn.Module):
         newest = history[:, :, -1]
         query = self.query(newest).reshape(batch, n_nodes, self.n_heads, head_dim)
         key, value = self.key_value(history).reshape(batch, n_nodes, n_slots, 2, self.n_heads, head_dim).unbind(3)
-        scores = torch.einsum("bkhe,bkshe->bkhs", query, key) * head_dim**-0.5
-        scores = scores.masked_fill(history_mask[:, None, None, :] < 0.5, float("-inf"))
-        fused = torch.einsum("bkhs,bkshe->bkhe", scores.softmax(-1), value).reshape(batch, n_nodes, d_model)
+        # Products and sums over the short axes (broadcasting): batched matmuls of 1 x 16 matrices are far slower.
+        scores = (query.unsqueeze(2) * key).sum(-1) * head_dim**-0.5  # (B, K, H', heads)
+        scores = scores.masked_fill(history_mask[:, None, :, None] < 0.5, float("-inf"))
+        fused = (scores.softmax(2).unsqueeze(-1) * value).sum(2).reshape(batch, n_nodes, d_model)
         return self.norm(newest + self.out(fused))
 
 

@@ -19,8 +19,8 @@ Three sections, every process held to one BLAS/OpenMP/torch thread:
 2. **Training throughput** of ``CompassPPO("CompassPolicy", make_vec_env(n_envs=16, ...), seed=0)`` with its
    defaults (n_steps, batch_size and n_epochs read off its signature): ``learn`` for two iterations, split by an
    SB3 callback into rollout (``_on_rollout_start`` to ``_on_rollout_end``) and update (rollout end to the next
-   rollout start, or to the end of ``learn``). Rates count agent steps (``n_steps * num_envs`` per iteration, ``num_envs = n_envs * M``).
-   The first iteration includes the warm-up; the second is the steady state.
+   rollout start, or to the end of ``learn``). Rates count agent steps (``n_steps * num_envs`` per iteration,
+   ``num_envs = n_envs * M``). The first iteration includes the warm-up; the second is the steady state.
 3. **Memory**: the process's peak RSS (``ru_maxrss``) after training (and of its worker processes, if any), and the
    storage of the rollout buffer (every observation array plus actions, rewards, returns, values, log_probs,
    advantages, episode_starts).

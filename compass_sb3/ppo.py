@@ -16,6 +16,9 @@ What it adds to ``stable_baselines3.PPO``:
 
 from __future__ import annotations
 
+import io
+import os
+import pathlib
 from collections import deque
 from typing import Any
 
@@ -161,6 +164,21 @@ class CompassPPO(PPO):
         if not isinstance(env, TeamRewardWrapper):
             env = self._wrap_team_env(env)
         super().set_env(env, force_reset=force_reset)
+
+    def save(self, path: str | os.PathLike | io.BufferedIOBase, exclude=None, include=None) -> None:
+        """SB3's ``save``, atomic for paths: a crash mid-save leaves the previous file, never half of a new one."""
+        if not isinstance(path, (str, os.PathLike)):
+            return super().save(path, exclude, include)
+        path = pathlib.Path(path)
+        if not path.suffix:
+            path = path.with_suffix(".zip")  # as SB3 does
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.zip")
+        try:
+            super().save(tmp, exclude, include)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "team_episodes"]

@@ -1,0 +1,25 @@
+"""The ``compass`` command: ``compass train``, ``compass enjoy``, ``compass demo``."""
+
+from __future__ import annotations
+
+import sys
+
+COMMANDS = {
+    "train": "compass_sb3.train",
+    "enjoy": "compass_sb3.enjoy",
+    "demo": "compass_sb3.demo",
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] not in COMMANDS:
+        names = ", ".join(COMMANDS)
+        raise SystemExit(f"usage: compass {{{names}}} [options]   (compass <command> --help for each)")
+    import importlib
+
+    importlib.import_module(COMMANDS[argv[0]]).main(argv[1:])
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""``compass enjoy``: watch a trained model: episodes rendered to a GIF, with each episode's metrics.
+
+::
+
+    compass enjoy --algo compass_ppo --env PersistentMonitoringTiny-v0 -f logs            # latest experiment
+    compass enjoy --algo compass_ppo --env PersistentMonitoringTiny-v0 -f logs --exp-id 2 --load-best
+    compass enjoy -i models/compass_k200_m3.zip --env PersistentMonitoring-v0 -o videos
+
+Writes ``<output>/<env>_seed<seed>.gif`` (one frame per step: trajectories over the GP std map, true targets) and
+``<output>/<env>_seed<seed>.json`` (the episode's metrics), and prints the metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from compass_sb3.registration import env_constructor
+from compass_sb3.zoo import ConfigError, algorithm, parse_override
+
+GIF_FRAME_MS = 250
+
+
+def find_model(args: argparse.Namespace) -> Path:
+    """The model file the flags name: ``-i``, or the final/best/checkpoint model of an experiment folder."""
+    if args.trained_agent is not None:
+        if not args.trained_agent.is_file():
+            raise ConfigError(f"-i: no such model file {args.trained_agent}")
+        return args.trained_agent
+    root = args.log_folder / args.algo
+    runs = sorted((p for p in root.glob(f"{args.env}_*") if p.name.rsplit("_", 1)[1].isdigit()),
+                  key=lambda p: int(p.name.rsplit("_", 1)[1]))  # fmt: skip
+    if not runs:
+        raise ConfigError(f"no experiment of {args.env} under {root}")
+    folder = runs[-1] if args.exp_id == 0 else root / f"{args.env}_{args.exp_id}"
+    name = "best_model.zip" if args.load_best else f"{args.env}.zip"
+    if args.load_checkpoint is not None:
+        name = f"rl_model_{args.load_checkpoint}_steps.zip"
+    if not (folder / name).is_file():
+        raise ConfigError(f"no model {folder / name}")
+    return folder / name
+
+
+def write_gif(path: Path, frames: list[np.ndarray]) -> None:
+    """Frames as an animated GIF, written atomically."""
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(frame) for frame in frames]
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".gif")
+    os.close(handle)
+    images[0].save(tmp, save_all=True, append_images=images[1:], duration=GIF_FRAME_MS, loop=0)
+    os.replace(tmp, path)
+
+
+def run(args: argparse.Namespace) -> list[dict[str, float]]:
+    model_path = find_model(args)
+    model = algorithm(args.algo).load(model_path, device="cpu")
+    output = args.output_folder or model_path.parent / "videos"
+    env_kwargs = parse_override(args.env_kwargs, "--env-kwargs")
+    env_fn = env_constructor(args.env, **env_kwargs, render_mode="rgb_array", track_metrics=True,
+                             render_target=args.render_target)  # fmt: skip
+    results = []
+    for episode in range(args.n_episodes):
+        seed = args.seed + episode
+        env = env_fn()
+        observations, _ = env.reset(seed=seed)
+        frames = [env.render()]
+        team_return = 0.0
+        while env.agents:
+            observations, rewards, _, _, infos = env.step(model.act(observations, deterministic=args.deterministic))
+            team_return += next(iter(rewards.values()))
+            frames.append(env.render())
+        metrics = {"seed": seed, "team_return": team_return, **next(iter(infos.values()))["episode_metrics"]}
+        stem = output / f"{args.env}_seed{seed}"
+        write_gif(stem.with_suffix(".gif"), frames)
+        stem.with_suffix(".json").write_text(json.dumps(metrics, indent=2))
+        summary = ", ".join(f"{key} {value:.3f}" for key, value in metrics.items() if key != "seed")
+        print(f"episode {episode} (seed {seed}): {summary}")
+        results.append(metrics)
+        env.close()
+    print(f"GIFs and metrics written to {output}/")
+    return results
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="compass enjoy", description="Render episodes of a trained model.")
+    parser.add_argument("--algo", default="compass_ppo", help="algorithm (compass_ppo)")
+    parser.add_argument("--env", default="PersistentMonitoring-v0", help="env id")
+    parser.add_argument("-f", "--log-folder", type=Path, default=Path("logs"), help="log folder of compass train")
+    parser.add_argument("--exp-id", type=int, default=0, help="experiment number (0: the latest)")
+    parser.add_argument("-i", "--trained-agent", type=Path, default=None, help="a model .zip (instead of -f)")
+    parser.add_argument("--load-best", action="store_true", help="the best evaluated model, not the final one")
+    parser.add_argument("--load-checkpoint", type=int, default=None, metavar="STEPS", help="a checkpoint")
+    parser.add_argument("-n", "--n-episodes", type=int, default=1, help="episodes")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    parser.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled)")
+    parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help="env keywords")
+    parser.add_argument("--render-target", type=int, default=None, help="target whose GP std is drawn (default all)")
+    parser.add_argument("-o", "--output-folder", type=Path, default=None, help="where to write (default: videos/)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    try:
+        run(args)
+    except ConfigError as error:
+        raise SystemExit(f"compass enjoy: error: {error}") from None
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,120 @@
+"""``compass train -optimize``: hyperparameter search with Optuna, as the zoo's ``-optimize``.
+
+Each trial samples hyperparameters, trains for ``-n`` agent steps with ``--n-evaluations`` evaluations (the pruning
+points), and scores the mean team return of ``--eval-episodes`` team episodes. The best trial is written as a ready
+zoo block, ``best_hyperparameters.yml``, keyed by the env id, together with every trial's values in ``trials.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.vec_env import VecMonitor
+
+from compass_sb3.zoo import Hyperparameters, algorithm, parse_block
+
+
+def sample_compass_ppo_params(trial: Any, n_agents: int) -> dict[str, Any]:
+    """The search space: PPO's usual knobs and the network's size (batch sizes stay multiples of M)."""
+    d_model = trial.suggest_categorical("d_model", [32, 64, 128])
+    return {
+        "learning_rate": trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True),
+        "n_epochs": trial.suggest_int("n_epochs", 2, 6),
+        "batch_size": n_agents * trial.suggest_categorical("teams_per_batch", [20, 40, 80]),
+        "ent_coef": trial.suggest_float("ent_coef", 1e-4, 5e-2, log=True),
+        "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
+        "gae_lambda": trial.suggest_categorical("gae_lambda", [0.9, 0.95, 0.98]),
+        "policy_kwargs": f"dict(d_model={d_model}, n_heads=4)",
+    }
+
+
+class TrialEvalCallback(EvalCallback):
+    """Evaluate, report to the trial, and stop a trial the pruner gives up on."""
+
+    def __init__(self, eval_env, trial: Any, n_eval_episodes: int, eval_freq: int) -> None:
+        super().__init__(eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, deterministic=False, verbose=0)
+        self.trial = trial
+        self.evaluations_done = 0
+        self.pruned = False
+
+    def _on_step(self) -> bool:
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            super()._on_step()
+            self.evaluations_done += 1
+            self.trial.report(self.last_mean_reward, self.evaluations_done)
+            if self.trial.should_prune():
+                self.pruned = True
+                return False
+        return True
+
+
+def write_trials_csv(path: Path, trials: list[Any]) -> None:
+    """One row per trial: number, state, value and the sampled parameters."""
+    names = sorted({name for trial in trials for name in trial.params})
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(["number", "state", "value", *names])
+        for trial in trials:
+            writer.writerow([trial.number, trial.state.name, trial.value, *(trial.params.get(n) for n in names)])
+
+
+def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int, seed: int) -> Path:
+    """Run the study; returns the folder with ``best_hyperparameters.yml``."""
+    import optuna
+
+    from compass_sb3.train import build_vec_env, next_experiment_folder, write_yaml
+
+    algo = algorithm(args.algo)
+    save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
+    save_path.mkdir(parents=True, exist_ok=True)
+    sampler = {"random": optuna.samplers.RandomSampler, "tpe": optuna.samplers.TPESampler}[args.sampler](seed=seed)
+    pruner = {
+        "halving": optuna.pruners.SuccessiveHalvingPruner(),
+        "median": optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=1),
+        "none": optuna.pruners.NopPruner(),
+    }[args.pruner]
+
+    def objective(trial: Any) -> float:
+        vec_env = build_vec_env(config, config.n_envs, seed + trial.number)
+        n_agents = vec_env.num_envs // config.n_envs
+        sampled = sample_compass_ppo_params(trial, n_agents)
+        block = {**config.raw, **sampled}
+        trial_config = parse_block(block, config.env_id, algo, f"trial {trial.number}")
+        trial.set_user_attr("block", {k: v for k, v in block.items() if k != "n_timesteps"})
+        model = algo(trial_config.policy, vec_env, seed=seed + trial.number, verbose=0, **trial_config.algo_kwargs)
+        eval_env = VecMonitor(build_vec_env(config, 1, seed + 10_000))
+        eval_freq = max(n_timesteps // args.n_evaluations // vec_env.num_envs, 1)
+        callback = TrialEvalCallback(eval_env, trial, args.eval_episodes * eval_env.num_envs, eval_freq)
+        try:
+            model.learn(n_timesteps, callback=callback)
+        except (AssertionError, ValueError, FloatingPointError) as error:  # a diverged trial
+            raise optuna.TrialPruned(str(error)) from error
+        finally:
+            vec_env.close()
+            eval_env.close()
+        if callback.pruned:
+            raise optuna.TrialPruned()
+        if not np.isfinite(callback.last_mean_reward):
+            raise optuna.TrialPruned("no evaluation result")
+        return float(callback.last_mean_reward)
+
+    study = optuna.create_study(
+        sampler=sampler, pruner=pruner, direction="maximize", storage=args.storage, study_name=args.study_name,
+        load_if_exists=args.storage is not None,
+    )  # fmt: skip
+    study.optimize(objective, n_trials=args.n_trials, n_jobs=args.n_jobs)
+    write_trials_csv(save_path / "trials.csv", study.trials)
+    completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if not completed:
+        raise RuntimeError(f"no trial of {len(study.trials)} completed; see {save_path / 'trials.csv'}")
+    best = study.best_trial
+    block = {"n_timesteps": config.raw["n_timesteps"], **best.user_attrs["block"]}
+    write_yaml(save_path / "best_hyperparameters.yml", {config.env_id: block})
+    print(f"Best trial {best.number}: mean team return {best.value:.3f}; block written to "
+          f"{save_path / 'best_hyperparameters.yml'}")  # fmt: skip
+    return save_path

@@ -1,0 +1,287 @@
+"""rl-baselines3-zoo hyperparameter files: loading, validation, and turning a block into algorithm keywords.
+
+A file maps env ids to blocks, in the zoo's format, unchanged::
+
+    PersistentMonitoring-v0:
+      n_envs: 16
+      n_timesteps: !!float 2e6
+      policy: 'CompassPolicy'
+      policy_kwargs: "dict(d_model=64, n_heads=4)"
+      learning_rate: lin_1e-4
+      env_kwargs: {n_targets: 8}
+
+Besides the zoo's own keys (:data:`ZOO_KEYS`), every key is a keyword of the algorithm. Strings are never passed
+to ``eval``: ``policy_kwargs`` is parsed as a literal ``dict(...)`` whose values are literals or known names
+(activation and optimizer classes), and ``lin_<x>`` becomes a linear schedule. Every problem raises
+:class:`ConfigError` naming the file, the block and the key.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import importlib
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+from stable_baselines3.common.utils import LinearSchedule
+
+from compass_sb3.ppo import CompassPPO
+
+ALGOS: dict[str, type[CompassPPO]] = {"compass_ppo": CompassPPO}
+# Keys the zoo itself reads (the rest go to the algorithm).
+ZOO_KEYS = (
+    "n_envs",
+    "n_timesteps",
+    "policy",
+    "policy_kwargs",
+    "normalize",
+    "env_wrapper",
+    "vec_env_wrapper",
+    "callback",
+    "env_kwargs",
+    "frame_stack",
+)
+# Keys whose value may be a ``lin_<initial>`` string, as in the zoo.
+SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
+# Names a policy_kwargs string may use besides literals.
+POLICY_KWARGS_NAMES: dict[str, Any] = {
+    **{f"{prefix}{name}": getattr(torch.nn, name) for prefix in ("nn.", "th.nn.", "torch.nn.")
+       for name in ("ReLU", "Tanh", "GELU", "ELU", "LeakyReLU", "SiLU")},
+    **{f"{prefix}{name}": getattr(torch.optim, name) for prefix in ("optim.", "th.optim.", "torch.optim.")
+       for name in ("Adam", "AdamW", "SGD", "RMSprop")},
+}  # fmt: skip
+
+
+class ConfigError(ValueError):
+    """A problem in a hyperparameter file or in command-line overrides."""
+
+
+@dataclass
+class Hyperparameters:
+    """One parsed config block.
+
+    :param env_id: the block's env id
+    :param n_envs: env copies
+    :param n_timesteps: agent steps to train
+    :param policy: policy name or class
+    :param env_kwargs: keywords of the env constructor
+    :param algo_kwargs: keywords of the algorithm, schedules and policy_kwargs parsed
+    :param env_wrappers: callables applied to every ParallelEnv copy
+    :param vec_env_wrappers: callables applied to the vector env
+    :param callbacks: SB3 callbacks
+    :param raw: the block as written (with overrides), for ``config.yml``
+    """
+
+    env_id: str
+    n_envs: int
+    n_timesteps: int
+    policy: str
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    algo_kwargs: dict[str, Any] = field(default_factory=dict)
+    env_wrappers: list[Callable] = field(default_factory=list)
+    vec_env_wrappers: list[Callable] = field(default_factory=list)
+    callbacks: list[Any] = field(default_factory=list)
+    raw: dict[str, Any] = field(default_factory=dict)
+
+
+def algorithm(name: str) -> type[CompassPPO]:
+    """The algorithm class of ``--algo name``."""
+    if name not in ALGOS:
+        raise ConfigError(f"unknown --algo {name!r}; available: {sorted(ALGOS)}")
+    return ALGOS[name]
+
+
+def read_blocks(path: str | Path) -> dict[str, Any]:
+    """All blocks of a YAML file (``yaml.safe_load``: no tags that build objects)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such hyperparameter file")
+    try:
+        blocks = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML: {error}") from error
+    if not isinstance(blocks, dict) or not all(isinstance(block, dict) for block in blocks.values()):
+        raise ConfigError(f"{path}: must map env ids to blocks of hyperparameters")
+    return blocks
+
+
+def parse_override(pairs: list[str] | None, flag: str) -> dict[str, Any]:
+    """``k:v`` pairs of ``--env-kwargs``/``-params``; values are read as YAML scalars or flow collections."""
+    parsed: dict[str, Any] = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition(":")
+        if not sep or not key:
+            raise ConfigError(f"{flag}: expected key:value, got {pair!r}")
+        try:
+            parsed[key] = yaml.safe_load(value)
+        except yaml.YAMLError as error:
+            raise ConfigError(f"{flag}: value of {key!r} is not valid YAML: {error}") from error
+    return parsed
+
+
+def load_hyperparameters(
+    path: str | Path, env_id: str, algo: str = "compass_ppo", overrides: dict[str, Any] | None = None
+) -> Hyperparameters:
+    """The block of ``env_id`` in ``path``, updated by ``overrides`` (``-params``), validated and parsed."""
+    blocks = read_blocks(path)
+    if env_id not in blocks:
+        raise ConfigError(f"{path}: no block for env id {env_id!r}; blocks: {sorted(blocks)}")
+    return parse_block(dict(blocks[env_id]) | (overrides or {}), env_id, algorithm(algo), f"{path}:{env_id}")
+
+
+def _algo_parameters(algo: type[CompassPPO]) -> dict[str, inspect.Parameter]:
+    """Keywords of the algorithm (its own and PPO's), without the positional ``policy`` and ``env``."""
+    parameters: dict[str, inspect.Parameter] = {}
+    for cls in reversed(algo.__mro__):
+        if "__init__" in vars(cls):
+            parameters.update(inspect.signature(cls.__init__).parameters)
+    return {
+        name: p for name, p in parameters.items()
+        if name not in ("self", "policy", "env", "kwargs", "_init_setup_model") and p.kind is not p.VAR_KEYWORD
+    }  # fmt: skip
+
+
+def _check_type(where: str, key: str, value: Any, default: Any) -> None:
+    """``value`` must have the type of the keyword's default (ints where ints are expected, and so on)."""
+    if default is None or default is inspect.Parameter.empty or callable(default):
+        return
+    expected: tuple[type, ...]
+    if isinstance(default, bool):
+        expected = (bool,)
+    elif isinstance(default, int):
+        expected = (int,)
+    elif isinstance(default, float):
+        expected = (int, float)
+    elif isinstance(default, (tuple, list)):
+        expected = (list, tuple)
+    else:
+        expected = (type(default),)
+    if isinstance(value, bool) and bool not in expected:
+        ok = False
+    else:
+        ok = isinstance(value, expected)
+    if not ok:
+        names = " or ".join(t.__name__ for t in expected)
+        raise ConfigError(f"{where}: {key} must be {names}, got {value!r}")
+
+
+def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], where: str) -> Hyperparameters:
+    """Validate a block and split it into what the zoo reads and what the algorithm takes."""
+    parameters = _algo_parameters(algo)
+    unknown = sorted(key for key in block if key not in ZOO_KEYS and key not in parameters)
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key(s) {unknown}; allowed: zoo keys {list(ZOO_KEYS)} and {algo.__name__} keywords"
+        )
+    for key in ("n_timesteps", "policy"):
+        if key not in block:
+            raise ConfigError(f"{where}: {key} is required")
+    n_envs = block.get("n_envs", 1)
+    if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
+        raise ConfigError(f"{where}: n_envs must be an integer >= 1, got {n_envs!r}")
+    n_timesteps = block["n_timesteps"]
+    if not isinstance(n_timesteps, (int, float)) or isinstance(n_timesteps, bool) or n_timesteps < 1:
+        raise ConfigError(f"{where}: n_timesteps must be a number >= 1, got {n_timesteps!r}")
+    if not isinstance(block["policy"], str):
+        raise ConfigError(f"{where}: policy must be a policy name such as 'CompassPolicy', got {block['policy']!r}")
+    if block.get("normalize", False):
+        raise ConfigError(f"{where}: normalize is not supported (the observation holds indices and masks)")
+    if block.get("frame_stack"):
+        raise ConfigError(f"{where}: frame_stack is not supported (the observation already holds a history)")
+    env_kwargs = block.get("env_kwargs", {}) or {}
+    if not isinstance(env_kwargs, dict):
+        raise ConfigError(f"{where}: env_kwargs must be a mapping, got {env_kwargs!r}")
+
+    algo_kwargs: dict[str, Any] = {}
+    for key, value in block.items():
+        if key in ZOO_KEYS:
+            continue
+        if key in SCHEDULE_KEYS and isinstance(value, str):
+            value = parse_schedule(value, where, key)
+        else:
+            _check_type(where, key, value, parameters[key].default)
+        algo_kwargs[key] = value
+    if "policy_kwargs" in block:
+        algo_kwargs["policy_kwargs"] = parse_policy_kwargs(block["policy_kwargs"], where)
+    return Hyperparameters(
+        env_id=env_id,
+        n_envs=n_envs,
+        n_timesteps=int(n_timesteps),
+        policy=block["policy"],
+        env_kwargs=dict(env_kwargs),
+        algo_kwargs=algo_kwargs,
+        env_wrappers=load_callables(block.get("env_wrapper"), where, "env_wrapper"),
+        vec_env_wrappers=load_callables(block.get("vec_env_wrapper"), where, "vec_env_wrapper"),
+        callbacks=[factory() for factory in load_callables(block.get("callback"), where, "callback")],
+        raw=dict(block),
+    )
+
+
+def parse_schedule(value: str, where: str, key: str) -> LinearSchedule | float:
+    """``lin_<initial>``: a schedule from ``initial`` to 0 over training, as the zoo reads it; other strings fail."""
+    if value.startswith("lin_"):
+        try:
+            initial = float(value[len("lin_") :])
+        except ValueError as error:
+            raise ConfigError(f"{where}: {key}: {value!r} is not lin_<number>") from error
+        return LinearSchedule(initial, 0.0, 1.0)
+    raise ConfigError(f"{where}: {key} must be a number or lin_<number>, got {value!r}")
+
+
+def parse_policy_kwargs(value: Any, where: str) -> dict[str, Any]:
+    """A ``dict(...)`` string (or a YAML mapping) of literals and known names, never evaluated as code."""
+    if isinstance(value, dict):
+        return dict(value)
+    if not isinstance(value, str):
+        raise ConfigError(f"{where}: policy_kwargs must be a dict(...) string or a mapping, got {value!r}")
+    try:
+        tree = ast.parse(value, mode="eval").body
+    except SyntaxError as error:
+        raise ConfigError(f"{where}: policy_kwargs is not a dict(...) expression: {value!r}") from error
+    return _literal(tree, where, value)
+
+
+def _literal(node: ast.AST, where: str, text: str) -> Any:
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict" and not node.args:
+        return {keyword.arg: _literal(keyword.value, where, text) for keyword in node.keywords}
+    if isinstance(node, ast.Dict):
+        return {_literal(k, where, text): _literal(v, where, text) for k, v in zip(node.keys, node.values, strict=True)}
+    if isinstance(node, (ast.List, ast.Tuple)):
+        items = [_literal(item, where, text) for item in node.elts]
+        return items if isinstance(node, ast.List) else tuple(items)
+    if isinstance(node, (ast.Name, ast.Attribute)):
+        name = ast.unparse(node)
+        if name in POLICY_KWARGS_NAMES:
+            return POLICY_KWARGS_NAMES[name]
+        if name in ("True", "False", "None"):
+            return ast.literal_eval(node)
+        raise ConfigError(f"{where}: policy_kwargs uses unknown name {name!r}; known: {sorted(POLICY_KWARGS_NAMES)}")
+    try:
+        return ast.literal_eval(node)
+    except ValueError as error:
+        raise ConfigError(f"{where}: policy_kwargs may hold only literals and known names: {text!r}") from error
+
+
+def load_callables(spec: Any, where: str, key: str) -> list[Callable]:
+    """The zoo's wrapper/callback spec: a dotted path, a ``{path: kwargs}`` mapping, or a list of those."""
+    if spec is None:
+        return []
+    items = spec if isinstance(spec, list) else [spec]
+    loaded: list[Callable] = []
+    for item in items:
+        path, kwargs = next(iter(item.items())) if isinstance(item, dict) else (item, {})
+        if not isinstance(path, str) or "." not in path:
+            raise ConfigError(f"{where}: {key} must name module.attribute, got {item!r}")
+        module_name, _, attribute = path.rpartition(".")
+        try:
+            target = getattr(importlib.import_module(module_name), attribute)
+        except (ImportError, AttributeError) as error:
+            raise ConfigError(f"{where}: {key}: cannot import {path!r}: {error}") from error
+        loaded.append(functools.partial(target, **dict(kwargs or {})))
+    return loaded

@@ -1,0 +1,53 @@
+# COMPASS (CompassPPO + CompassPolicy) in the rl-baselines3-zoo hyperparameter format.
+#   compass train --algo compass_ppo --env <block id> -conf zoo_configs/compass.yml -tb runs
+# n_timesteps counts agent steps (one team decision of M agents = M steps).
+
+# The paper's default setting (K=200, M=3, N=8, B=30) at the paper's scale: 16 envs, T=100, Adam 1e-4 decayed
+# exponentially, GAE 0.99/0.95, clip 0.2; a larger network and more epochs, for a GPU machine.
+PersistentMonitoring-v0:
+  n_envs: 16
+  n_timesteps: !!float 1e7
+  policy: 'CompassPolicy'
+  policy_kwargs: "dict(d_model=128, n_heads=4, n_layers=1)"
+  n_steps: 100
+  batch_size: 240
+  n_epochs: 4
+  learning_rate: !!float 1e-4
+  lr_decay: 0.1
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  curriculum: true
+  curriculum_steps: 1800000
+
+# The same setting, sized for CPU training on 2 cores (about 190 agent-steps/s; see docs/benchmarks.md).
+PersistentMonitoringCPU-v0:
+  n_envs: 16
+  n_timesteps: !!float 3e6
+  policy: 'CompassPolicy'
+  policy_kwargs: "dict(d_model=64, n_heads=4, n_layers=1)"
+  n_steps: 100
+  batch_size: 240
+  n_epochs: 3
+  learning_rate: !!float 1e-4
+  lr_decay: 0.1
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  curriculum: true
+  curriculum_steps: 1800000
+
+# A tiny setting (K=30, M=2, N=2, B=10) for smoke runs: seconds on a laptop.
+PersistentMonitoringTiny-v0:
+  n_envs: 4
+  n_timesteps: 2000
+  policy: 'CompassPolicy'
+  policy_kwargs: "dict(d_model=32, n_heads=2)"
+  n_steps: 20
+  batch_size: 40
+  n_epochs: 2
+  learning_rate: !!float 3e-4
+  lr_decay: 1.0
+  curriculum_steps: 2000

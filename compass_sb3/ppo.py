@@ -231,8 +231,17 @@ class CompassPPO(PPO):
 
     # ---------------------------------------------------------------------------------------- deployment
     def act(self, observations: dict[str, dict[str, np.ndarray]], deterministic: bool = True) -> dict[str, int]:
-        """Actions for every agent of a PettingZoo env from its per-agent observations, in one call."""
+        """Actions for every agent of a PettingZoo env from its per-agent observations, in one call.
+
+        Unlike ``predict``, this does not hold the observations to the training env's shapes: the actor works on
+        graphs and teams of other sizes (same number of targets), as the paper's evaluation grid needs.
+        """
         agents = list(observations)
-        batch = {key: np.stack([observations[agent][key] for agent in agents]) for key in observations[agents[0]]}
-        actions, _ = self.predict(batch, deterministic=deterministic)
-        return {agent: int(action) for agent, action in zip(agents, actions, strict=True)}
+        batch = {
+            key: torch.as_tensor(np.stack([observations[agent][key] for agent in agents]), device=self.device)
+            for key in observations[agents[0]]
+        }
+        self.policy.set_training_mode(False)
+        with torch.no_grad():
+            actions = self.policy.get_distribution(batch).get_actions(deterministic=deterministic)
+        return {agent: int(action) for agent, action in zip(agents, actions.cpu().numpy(), strict=True)}

@@ -144,8 +144,13 @@ class CompassPolicy(ActorCriticPolicy):
 
     # --------------------------------------------------------------------------------------- the network
     def team_groups(self, obs: dict[str, torch.Tensor]) -> int:
-        """Size of the groups of consecutive rows that share their node tensors: M if every group does, else 1."""
-        m = self.layout.n_agents
+        """Size of the groups of consecutive rows that share their node tensors: M if every group does, else 1.
+
+        M is read off the batch's ``state`` (4N + 2M + 1 wide), so a policy trained with one team size also groups
+        the teams of another.
+        """
+        n_targets = (obs["node_history"].shape[-1] - 1) // 4
+        m = (obs["state"].shape[-1] - 4 * n_targets - 1) // 2
         batch = obs["node_history"].shape[0]
         if m == 1 or batch % m:
             return 1
@@ -155,26 +160,35 @@ class CompassPolicy(ActorCriticPolicy):
                 return 1
         return m
 
-    def _network_outputs(self, network: CompassNetwork, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    def _network_outputs(
+        self, network: CompassNetwork, obs: dict[str, torch.Tensor], with_values: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         group = self.team_groups(obs)
         team_obs = {key: obs[key][::group] for key in TEAM_KEYS}  # the first agent of each group
         nodes = network.encoder(team_obs)
-        return network.actor(nodes, obs, group), network.critic(nodes, obs, group)
+        values = network.critic(nodes, obs, group) if with_values else None
+        return network.actor(nodes, obs, group), values
 
-    def logits_and_values(self, obs: PyTorchObs) -> tuple[torch.Tensor, torch.Tensor]:
-        """Move logits (B, A), masked, and values (B, 1) of a batch of per-agent observations."""
+    def logits_and_values(self, obs: PyTorchObs, with_values: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Move logits (B, A), masked, and values (B, 1) (None without ``with_values``) of per-agent observations.
+
+        Acting needs no values, and the actor reads no size that depends on K or M, so a policy acts in graphs and
+        teams of other sizes than it was trained on (agents beyond its networks reuse them, ``agent_id`` modulo).
+        """
         obs = preprocess_obs(obs, self.observation_space, normalize_images=False)
         if self.share_parameters:
-            return self._network_outputs(self.networks[0], obs)
-        agent_id = obs["agent_id"].long().reshape(-1)
+            return self._network_outputs(self.networks[0], obs, with_values)
+        agent_id = obs["agent_id"].long().reshape(-1) % len(self.networks)
         batch = agent_id.shape[0]
-        logits = obs["action_mask"].new_empty((batch, self.layout.n_actions))
-        values = obs["action_mask"].new_empty((batch, 1))
+        logits = obs["action_mask"].new_empty((batch, obs["action_mask"].shape[-1]))
+        values = obs["action_mask"].new_empty((batch, 1)) if with_values else None
         for m, network in enumerate(self.networks):
             rows = torch.nonzero(agent_id == m).reshape(-1)
             if len(rows):
                 subset = {key: value[rows] for key, value in obs.items()}
-                logits[rows], values[rows] = self._network_outputs(network, subset)
+                logits[rows], subset_values = self._network_outputs(network, subset, with_values)
+                if values is not None:
+                    values[rows] = subset_values
         return logits, values
 
     # -------------------------------------------------------------------------------------- SB3 interface
@@ -192,7 +206,7 @@ class CompassPolicy(ActorCriticPolicy):
         return values, distribution.log_prob(actions), distribution.entropy()
 
     def get_distribution(self, obs: PyTorchObs) -> Distribution:
-        logits, _ = self.logits_and_values(obs)
+        logits, _ = self.logits_and_values(obs, with_values=False)
         return self.action_dist.proba_distribution(action_logits=logits)
 
     def predict_values(self, obs: PyTorchObs) -> torch.Tensor:

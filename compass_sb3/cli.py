@@ -1,4 +1,4 @@
-"""The ``compass`` command: ``compass train``, ``compass enjoy``, ``compass demo``."""
+"""The ``compass`` command: ``compass train``, ``compass enjoy``, ``compass eval``, ``compass demo``."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import sys
 COMMANDS = {
     "train": "compass_sb3.train",
     "enjoy": "compass_sb3.enjoy",
+    "eval": "compass_sb3.evaluation",
     "demo": "compass_sb3.demo",
 }
 

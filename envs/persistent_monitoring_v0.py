@@ -377,7 +377,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without a render_mode; set render_mode at construction")
             return None
-        scene = self._scene()
+        scene = self.scene()
         if self.render_mode == "rgb_array":
             return draw(scene)
         import matplotlib.pyplot as plt
@@ -503,7 +503,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             for m, agent in enumerate(self.agents)
         }
 
-    def _scene(self) -> Scene:
+    def scene(self) -> Scene:
+        """What a picture of the current step shows (see ``compass_sb3.envs.rendering``)."""
         grid = map_grid()
         _, var = self._belief.predict(grid, self.time)
         std = np.sqrt(var)

@@ -1,0 +1,430 @@
+"""``compass eval``: the paper's evaluation (Section V): methods x settings, Table I, Table II, Fig. 3, Fig. 1.
+
+::
+
+    compass eval --models compass=models/compass_k200_m3.zip stamp_star=models/stamp_star_k200_m3.zip \\
+        --nodes 100 200 400 --agents 2 3 5 --runs 10 --out results
+
+Every method meets the same episodes (common random numbers: run ``r`` of a setting uses seed ``--seed + r`` for
+the env and for the random baseline). Each finished run is appended at once to ``runs.csv`` (one line, flushed),
+so an interrupted evaluation resumes where it stopped; a run that crashes is written to ``errors.csv`` and the
+others go on. Learned methods come from the model files given with ``--models``; a method without one is skipped,
+never replaced. Outputs, all in ``--out``: ``runs.csv``, ``table1.md`` (the paper's Table I layout), ``table2.md``
+(ablations), ``fig3_uncertainty.png`` (Avg Unc over mission time), ``fig1_episode.png`` (one episode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import csv
+import functools
+import multiprocessing
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+LEARNED_METHODS = ("compass", "stamp_star", "no_presence", "no_spatial_attention", "no_temporal_attention")
+HEURISTIC_METHODS = ("auction", "coverage", "random")
+METHODS = LEARNED_METHODS + HEURISTIC_METHODS
+ABLATIONS = ("compass", "no_presence", "no_spatial_attention", "no_temporal_attention")
+LABELS = {
+    "compass": "COMPASS",
+    "stamp_star": "STAMP*",
+    "no_presence": "No PresenceInfo",
+    "no_spatial_attention": "No SpatialAttn",
+    "no_temporal_attention": "No TemporalAttn",
+    "auction": "Auction",
+    "coverage": "Coverage",
+    "random": "Random",
+}
+# Table I's metrics: (column, label, True when lower is better).
+TABLE1_METRICS = (
+    ("avg_unc", "Avg Unc", True),
+    ("jsd", "Avg JSD", True),
+    ("min_visits", "Min Visits", False),
+    ("avg_visits", "Avg Visits", False),
+)
+TABLE2_METRICS = (("avg_unc", "Uncertainty", True), ("rmse", "RMSE", True), ("avg_visits", "Visits", False))
+RESULT_COLUMNS = (
+    "method", "n_nodes", "n_agents", "n_targets", "budget", "run", "seed",
+    "avg_unc", "jsd", "rmse", "min_visits", "avg_visits", "team_return", "inference_ms", "unc_over_time",
+)  # fmt: skip
+KEY_COLUMNS = ("method", "n_nodes", "n_agents", "n_targets", "budget", "run")
+EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One evaluation episode."""
+
+    method: str
+    n_nodes: int
+    n_agents: int
+    n_targets: int
+    budget: int
+    run: int
+    seed: int
+
+    def key(self) -> tuple:
+        return (self.method, self.n_nodes, self.n_agents, self.n_targets, self.budget, self.run)
+
+    def env_kwargs(self) -> dict[str, int]:
+        return dict(n_nodes=self.n_nodes, n_agents=self.n_agents, n_targets=self.n_targets, budget=self.budget)
+
+
+@functools.cache
+def _load_model(path: str):
+    """A model per worker process, loaded once."""
+    import torch
+
+    from compass_sb3.ppo import CompassPPO
+
+    torch.set_num_threads(1)
+    return CompassPPO.load(path, device="cpu")
+
+
+def make_team_policy(method: str, model_path: str | None):
+    """The method as an object with ``reset(observations, seed)`` and ``act(observations)``."""
+    from compass_sb3.baselines import HEURISTICS, TeamPolicy
+
+    if method in HEURISTICS:
+        return HEURISTICS[method]()
+    model = _load_model(model_path)
+
+    class LearnedPolicy(TeamPolicy):
+        def act(self, observations):
+            return model.act(observations, deterministic=False)
+
+    return LearnedPolicy()
+
+
+def evaluate_run(spec: RunSpec, model_path: str | None) -> dict[str, Any]:
+    """Play one episode and return its result row (``unc_over_time``: Avg Unc at every decision step)."""
+    import torch
+
+    from compass_sb3.envs import persistent_monitoring_v0
+
+    torch.set_num_threads(1)
+    policy = make_team_policy(spec.method, model_path)
+    env = persistent_monitoring_v0.parallel_env(**spec.env_kwargs(), track_metrics=True)
+    observations, infos = env.reset(seed=spec.seed)
+    policy.reset(observations, seed=spec.seed)
+    uncertainty = [infos["agent_0"]["metrics"]["avg_unc"]]
+    decision_seconds = []
+    team_return = 0.0
+    while env.agents:
+        start = time.perf_counter()
+        actions = policy.act(observations)
+        decision_seconds.append(time.perf_counter() - start)
+        observations, rewards, _, _, infos = env.step(actions)
+        team_return += rewards["agent_0"]
+        uncertainty.append(infos["agent_0"]["metrics"]["avg_unc"])
+    metrics = infos["agent_0"]["episode_metrics"]
+    return {
+        **asdict(spec),
+        **{name: metrics[name] for name in EPISODE_METRICS},
+        "team_return": team_return,
+        "inference_ms": 1e3 * float(np.mean(decision_seconds)),
+        "unc_over_time": " ".join(f"{u:.5f}" for u in uncertainty),
+    }
+
+
+# ------------------------------------------------------------------------------------------- results file
+def read_results(path: Path) -> list[dict[str, Any]]:
+    """Rows of ``runs.csv``; a line cut short by an interruption is dropped."""
+    if not path.is_file():
+        return []
+    rows = []
+    with path.open(newline="") as stream:
+        for row in csv.DictReader(stream):
+            if None in row.values() or len(row) != len(RESULT_COLUMNS) or not row["unc_over_time"]:
+                continue
+            parsed: dict[str, Any] = dict(row)
+            for name in ("n_nodes", "n_agents", "n_targets", "budget", "run", "seed"):
+                parsed[name] = int(row[name])
+            for name in (*EPISODE_METRICS, "team_return", "inference_ms"):
+                parsed[name] = float(row[name])
+            parsed["unc_over_time"] = np.array([float(u) for u in row["unc_over_time"].split()])
+            rows.append(parsed)
+    return rows
+
+
+def append_row(path: Path, row: dict[str, Any], columns: tuple[str, ...]) -> None:
+    """Append one line and flush it to disk, writing the header first for a new file."""
+    new = not path.is_file() or path.stat().st_size == 0
+    with path.open("a", newline="") as stream:
+        writer = csv.DictWriter(stream, fieldnames=columns)
+        if new:
+            writer.writeheader()
+        writer.writerow({name: row[name] for name in columns})
+        stream.flush()
+        os.fsync(stream.fileno())
+
+
+# ----------------------------------------------------------------------------------------------- checks
+def parse_models(pairs: list[str] | None) -> dict[str, str]:
+    models = {}
+    for pair in pairs or []:
+        method, sep, path = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--models takes METHOD=PATH, got {pair!r}")
+        if method not in LEARNED_METHODS:
+            raise ValueError(f"--models: {method!r} is not a learned method; learned methods: {list(LEARNED_METHODS)}")
+        models[method] = path
+    return models
+
+
+def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpec]) -> list[str]:
+    """Fail before any run on an unknown method, an impossible setting or an unusable model; return what runs."""
+    from compass_sb3.envs import persistent_monitoring_v0
+    from compass_sb3.policies import CompassPolicy
+
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; methods: {list(METHODS)}")
+    for spec in {s.env_kwargs().__repr__(): s for s in settings}.values():
+        persistent_monitoring_v0.parallel_env(**spec.env_kwargs())  # raises ValueError naming the keyword
+    runnable = []
+    for method in methods:
+        if method in HEURISTIC_METHODS:
+            runnable.append(method)
+            continue
+        if method not in models:
+            print(f"skipping {method}: no model file (give --models {method}=PATH)")
+            continue
+        path = Path(models[method])
+        if not path.is_file():
+            raise ValueError(f"--models {method}: no such file {path}")
+        model = _load_model(str(path))
+        if not isinstance(model.policy, CompassPolicy):
+            raise ValueError(f"--models {method}: {path} holds a {type(model.policy).__name__}, not a CompassPolicy")
+        trained_targets = model.policy.layout.n_targets
+        wrong = sorted({s.n_targets for s in settings if s.n_targets != trained_targets})
+        if wrong:
+            raise ValueError(
+                f"--models {method}: {path} was trained with {trained_targets} targets (node features 4N + 1), "
+                f"the settings ask for {wrong}"
+            )
+        runnable.append(method)
+    return runnable
+
+
+# ------------------------------------------------------------------------------------------------- run
+def plan_runs(args: argparse.Namespace, methods: list[str]) -> list[RunSpec]:
+    default = (args.default_setting[0], args.default_setting[1])
+    specs = []
+    for n_nodes in args.nodes:
+        for n_agents in args.agents:
+            n_runs = max(args.runs, args.fig3_runs) if (n_nodes, n_agents) == default else args.runs
+            for run in range(n_runs):
+                for method in methods:
+                    specs.append(RunSpec(method, n_nodes, n_agents, args.targets, args.budget, run, args.seed + run))
+    return specs
+
+
+def run_all(specs: list[RunSpec], models: dict[str, str], out: Path, workers: int, progress: bool) -> int:
+    """Run what ``runs.csv`` lacks; returns how many runs failed (written to ``errors.csv``)."""
+    done = {tuple(row[c] for c in KEY_COLUMNS) for row in read_results(out / "runs.csv")}
+    todo = [spec for spec in specs if spec.key() not in done]
+    print(f"{len(specs) - len(todo)} of {len(specs)} runs already in {out / 'runs.csv'}; running {len(todo)}")
+    failures = 0
+    context = multiprocessing.get_context("forkserver")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        futures = {pool.submit(evaluate_run, spec, models.get(spec.method)): spec for spec in todo}
+        finished = concurrent.futures.as_completed(futures)
+        if progress:
+            from tqdm import tqdm
+
+            finished = tqdm(finished, total=len(futures), desc="compass eval", unit="run")
+        for future in finished:
+            spec = futures[future]
+            try:
+                append_row(out / "runs.csv", future.result(), RESULT_COLUMNS)
+            except Exception as error:  # one broken run must not lose the others
+                failures += 1
+                append_row(out / "errors.csv", {**asdict(spec), "error": repr(error)}, (*asdict(spec), "error"))
+    return failures
+
+
+# --------------------------------------------------------------------------------------------- reports
+def _mean_std(rows: list[dict[str, Any]], name: str) -> tuple[float, float]:
+    values = np.array([row[name] for row in rows])
+    return float(values.mean()), float(values.std())
+
+
+def _select(rows, **where) -> list[dict[str, Any]]:
+    return [row for row in rows if all(row[k] == v for k, v in where.items())]
+
+
+def _cell(mean: float, std: float, with_std: bool, digits: int, bold: bool) -> str:
+    text = f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if with_std else "")
+    return f"**{text}**" if bold else text
+
+
+def table1(rows: list[dict[str, Any]], methods: list[str], nodes: list[int], agents: list[int], runs: int,
+           default_nodes: int, with_std: bool) -> str:  # fmt: skip
+    """The paper's Table I: metrics x K rows, method x M columns, the best of each column group in bold."""
+    rows = [row for row in rows if row["run"] < runs]
+    header = "| Metric | K | " + " | ".join(f"{LABELS[m]} M={a}" for m in methods for a in agents) + " |"
+    lines = [header, "|---|---|" + "---:|" * (len(methods) * len(agents))]
+    for name, label, lower_is_better in (*TABLE1_METRICS, ("inference_ms", "Inference Time (ms)", True)):
+        for n_nodes in nodes if name != "inference_ms" else [default_nodes]:
+            stats = {(m, a): _select(rows, method=m, n_nodes=n_nodes, n_agents=a) for m in methods for a in agents}
+            best = {}
+            for a in agents:
+                means = {m: _mean_std(stats[(m, a)], name)[0] for m in methods if stats[(m, a)]}
+                if means:
+                    best[a] = (min if lower_is_better else max)(means, key=means.get)
+            cells = []
+            for m in methods:
+                for a in agents:
+                    if not stats[(m, a)]:
+                        cells.append("-")
+                        continue
+                    mean, std = _mean_std(stats[(m, a)], name)
+                    cells.append(_cell(mean, std, with_std, 1 if "visits" in name else 2, best.get(a) == m))
+            arrow = "↓" if lower_is_better else "↑"
+            lines.append(f"| {label} {arrow} | {n_nodes} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table2(rows: list[dict[str, Any]], n_nodes: int, n_agents: int, runs: int, with_std: bool) -> str:
+    """The paper's Table II: the full model and its ablations at the default setting."""
+    rows = [row for row in rows if row["run"] < runs and row["n_nodes"] == n_nodes and row["n_agents"] == n_agents]
+    present = [m for m in ABLATIONS if _select(rows, method=m)]
+    lines = ["| Variant | " + " | ".join(label for _, label, _ in TABLE2_METRICS) + " |", "|---|" + "---:|" * 3]
+    best = {}
+    for name, _, lower in TABLE2_METRICS:
+        means = {m: _mean_std(_select(rows, method=m), name)[0] for m in present}
+        if means:
+            best[name] = (min if lower else max)(means, key=means.get)
+    for m in present:
+        selected = _select(rows, method=m)
+        cells = [_cell(*_mean_std(selected, name), with_std, 1 if "visits" in name else 2, best.get(name) == m)
+                 for name, _, _ in TABLE2_METRICS]  # fmt: skip
+        lines.append(f"| {'Full COMPASS' if m == 'compass' else LABELS[m]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agents: int, path: Path) -> None:
+    """Avg Unc over mission time at the default setting: mean and a std band per method."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 4), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for method in methods:
+        series = [row["unc_over_time"] for row in _select(rows, method=method, n_nodes=n_nodes, n_agents=n_agents)]
+        if not series:
+            continue
+        curves = np.stack(series)
+        mean, std = curves.mean(0), curves.std(0)
+        steps = np.arange(len(mean))
+        ax.plot(steps, mean, label=f"{LABELS[method]} ({len(series)} runs)")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    ax.set_xlabel("decision step")
+    ax.set_ylabel("Avg Unc (GP std near the targets)")
+    ax.set_title(f"Average uncertainty over mission time (K={n_nodes}, M={n_agents})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save_figure(fig, path)
+
+
+def figure1(method: str, model_path: str | None, spec: RunSpec, path: Path) -> None:
+    """One episode of ``method``: trajectories over the uncertainty map at the end (the paper's Fig. 1, left)."""
+    from compass_sb3.envs import persistent_monitoring_v0
+    from compass_sb3.envs.rendering import draw
+
+    policy = make_team_policy(method, model_path)
+    env = persistent_monitoring_v0.parallel_env(**spec.env_kwargs(), render_mode="rgb_array")
+    observations, _ = env.reset(seed=spec.seed)
+    policy.reset(observations, seed=spec.seed)
+    while env.agents:
+        observations, *_ = env.step(policy.act(observations))
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 6), dpi=100)
+    FigureCanvasAgg(fig)
+    scene = env.scene()
+    scene.title = f"{LABELS[method]}: {scene.title}"
+    draw(scene, fig)
+    _save_figure(fig, path)
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
+    fig.savefig(tmp)
+    os.replace(tmp, path)
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str, str]) -> None:
+    rows = [row for row in read_results(args.out / "runs.csv") if row["method"] in methods]
+    default_nodes, default_agents = args.default_setting
+    _write_text(
+        args.out / "table1.md", table1(rows, methods, args.nodes, args.agents, args.runs, default_nodes, args.std)
+    )
+    _write_text(args.out / "table2.md", table2(rows, default_nodes, default_agents, args.runs, args.std))
+    figure3(rows, methods, default_nodes, default_agents, args.out / "fig3_uncertainty.png")
+    shown = next((m for m in ("compass", *methods) if m in methods), methods[0])
+    figure1(shown, models.get(shown), RunSpec(shown, default_nodes, default_agents, args.targets, args.budget, 0,
+                                              args.seed), args.out / "fig1_episode.png")  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="compass eval", description="The paper's tables and figures.")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), help=f"methods, of {list(METHODS)}")
+    parser.add_argument(
+        "--models", nargs="+", default=None, metavar="METHOD=PATH", help="model files of learned methods"
+    )
+    parser.add_argument("--nodes", nargs="+", type=int, default=[100, 200, 400], help="graph sizes K")
+    parser.add_argument("--agents", nargs="+", type=int, default=[2, 3, 5], help="team sizes M")
+    parser.add_argument("--targets", type=int, default=8, help="targets N")
+    parser.add_argument("--budget", type=int, default=30, help="budget B")
+    parser.add_argument("--runs", type=int, default=10, help="runs per setting and method (tables)")
+    parser.add_argument("--fig3-runs", type=int, default=20, help="runs at the default setting (Fig. 3)")
+    parser.add_argument("--default-setting", nargs=2, type=int, default=[200, 3], metavar=("K", "M"),
+                        help="the setting of Table II and the figures")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=100_000, help="seed of run 0 (run r uses seed + r)")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes")
+    parser.add_argument("--std", action="store_true", help="tables show mean ± std")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    try:
+        models = parse_models(args.models)
+        if tuple(args.default_setting) not in {(k, m) for k in args.nodes for m in args.agents}:
+            raise ValueError(f"--default-setting {args.default_setting} is not in --nodes x --agents")
+        probe = plan_runs(args, list(HEURISTIC_METHODS[:1]))
+        methods = check_plan(args.methods, models, probe)
+        if not methods:
+            raise ValueError("no method to evaluate")
+    except ValueError as error:
+        raise SystemExit(f"compass eval: error: {error}") from None
+    args.out.mkdir(parents=True, exist_ok=True)
+    failures = run_all(plan_runs(args, methods), models, args.out, args.workers, not args.no_progress)
+    write_reports(args, methods, models)
+    print(f"results in {args.out}/: runs.csv, table1.md, table2.md, fig3_uncertainty.png, fig1_episode.png")
+    if failures:
+        raise SystemExit(f"compass eval: {failures} run(s) failed; see {args.out / 'errors.csv'} (rerun to retry)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,64 +1,59 @@
-"""The README's main job on a small embedded default: a seeded random-policy rollout, pictured and measured.
+"""The README's main job on a small embedded default: train briefly, evaluate against the baselines, plot.
 
-``python -m compass_sb3.demo --out outputs/demo`` runs one episode of ``persistent_monitoring_v0`` with uniformly
-random valid moves, writes the first and last frames as PNG files, and prints the episode's metrics.
+``python -m compass_sb3.demo --out outputs/demo`` (also ``compass demo``), in a few minutes on two CPU cores:
+
+1. trains COMPASS on the tiny zoo block ``PersistentMonitoringTiny-v0`` (K=30, M=2, N=2, B=10; k=10) through
+   ``compass train``, with TensorBoard logs in ``<out>/runs`` and the zoo layout in ``<out>/logs``;
+2. evaluates it with ``compass eval`` against Auction, Coverage and Random (and a shipped model given with
+   ``--model``) on the tiny setting, writing ``runs.csv``, ``table1.md``, ``table2.md``, ``fig3_uncertainty.png`` and
+   ``fig1_episode.png`` to ``<out>/eval``;
+3. prints the table.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import tempfile
 from pathlib import Path
 
-import numpy as np
+from compass_sb3 import evaluation, train
+from compass_sb3.registration import ENV_IDS
 
-from compass_sb3.envs import persistent_monitoring_v0
-
-# The small default: the paper's team (M=3, N=8, B=30) on a 100-node graph.
-DEMO_ENV_KWARGS = dict(n_nodes=100, n_agents=3, n_targets=8, budget=30)
-
-
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write an RGB image atomically (a crash never leaves a half-written file under ``path``)."""
-    import matplotlib.image
-
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
-    os.close(handle)
-    matplotlib.image.imsave(tmp, image)
-    os.replace(tmp, path)
-
-
-def random_rollout(out: Path, seed: int) -> dict[str, float]:
-    """Run one random-policy episode, write ``first_frame.png``, ``last_frame.png`` and ``metrics.json``."""
-    out.mkdir(parents=True, exist_ok=True)
-    env = persistent_monitoring_v0.parallel_env(**DEMO_ENV_KWARGS, track_metrics=True, render_mode="rgb_array")
-    rng = np.random.default_rng(seed)
-    observations, _ = env.reset(seed=seed)
-    write_png(out / "first_frame.png", env.render())
-    team_return = 0.0
-    while env.agents:
-        actions = {agent: int(rng.choice(np.flatnonzero(obs["action_mask"]))) for agent, obs in observations.items()}
-        observations, rewards, _, _, infos = env.step(actions)
-        team_return += next(iter(rewards.values()))
-    write_png(out / "last_frame.png", env.render())
-    metrics = {"team_return": team_return, **next(iter(infos.values()))["episode_metrics"]}
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    env.close()
-    return metrics
+DEMO_ENV = "PersistentMonitoringTiny-v0"
+# Agent steps of the brief training run (about a minute here) and evaluation runs per method.
+DEMO_TIMESTEPS = 12_000
+DEMO_RUNS = 20
+# compass eval builds its graphs with the env's default k; the demo trains on the same graphs.
+EVAL_K_NEIGHBORS = 10
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="compass demo", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the episode and of the random policy")
+    parser.add_argument("--seed", type=int, default=0, help="training seed")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=DEMO_TIMESTEPS, help="agent steps of training")
+    parser.add_argument("--runs", type=int, default=DEMO_RUNS, help="evaluation runs per method")
+    parser.add_argument("--model", type=Path, default=None, help="also evaluate this trained model (as 'compass')")
     args = parser.parse_args(argv)
-    metrics = random_rollout(args.out, args.seed)
-    print(f"random policy, {DEMO_ENV_KWARGS}, seed {args.seed}")
-    for key, value in metrics.items():
-        print(f"  {key:12s} {value:.3f}")
-    print(f"frames and metrics written to {args.out}/")
+
+    folder = train.run(
+        train.build_parser().parse_args(
+            ["--env", DEMO_ENV, "-tb", str(args.out / "runs"), "-f", str(args.out / "logs"), "-n",
+             str(args.n_timesteps), "--seed", str(args.seed), "--eval-freq", str(args.n_timesteps // 2),
+             "--eval-episodes", "3", "--verbose", "0", "--env-kwargs", f"k_neighbors:{EVAL_K_NEIGHBORS}"]
+        )
+    )  # fmt: skip
+    model = args.model or folder / f"{DEMO_ENV}.zip"
+    setting = ENV_IDS[DEMO_ENV]
+    evaluation.main(
+        ["--models", f"compass={model}", "--methods", "compass", "auction", "coverage", "random",
+         "--nodes", str(setting["n_nodes"]), "--agents", str(setting["n_agents"]), "--targets",
+         str(setting["n_targets"]), "--budget", str(setting["budget"]), "--runs", str(args.runs), "--fig3-runs",
+         str(args.runs), "--default-setting", str(setting["n_nodes"]), str(setting["n_agents"]), "--std",
+         "--no-progress", "--out", str(args.out / "eval")]
+    )  # fmt: skip
+    print()
+    print((args.out / "eval" / "table1.md").read_text())
+    print(f"TensorBoard: tensorboard --logdir {args.out / 'runs'}")
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ agents is M agent steps. ``--eval-episodes`` counts team episodes.
 from __future__ import annotations
 
 import argparse
+import importlib.resources
 import os
 import sys
 import tempfile
@@ -31,14 +32,16 @@ from compass_sb3.registration import env_constructor
 from compass_sb3.vec_env import make_vec_env
 from compass_sb3.zoo import ConfigError, Hyperparameters, algorithm, load_hyperparameters, parse_override
 
-DEFAULT_CONFIG = Path("zoo_configs/compass.yml")
+# The packaged copy of zoo_configs/compass.yml (envs/, policies/ and zoo_configs/ install inside compass_sb3).
+DEFAULT_CONFIG = Path(str(importlib.resources.files("compass_sb3.zoo_configs") / "compass.yml"))
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="compass train", description="Train from a zoo-style hyperparameter file.")
     parser.add_argument("--algo", default="compass_ppo", help="algorithm (compass_ppo)")
     parser.add_argument("--env", default="PersistentMonitoring-v0", help="env id: selects the config block")
-    parser.add_argument("-conf", "--conf-file", type=Path, default=DEFAULT_CONFIG, help="hyperparameter YAML file")
+    parser.add_argument("-conf", "--conf-file", type=Path, default=DEFAULT_CONFIG,
+                        help="hyperparameter YAML file (default: the packaged zoo_configs/compass.yml)")  # fmt: skip
     parser.add_argument("-tb", "--tensorboard-log", default="", help="TensorBoard log folder ('' for none)")
     parser.add_argument("-n", "--n-timesteps", type=int, default=-1, help="agent steps to train (-1: the config's)")
     parser.add_argument("--seed", type=int, default=-1, help="random seed (-1: drawn)")

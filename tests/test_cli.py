@@ -1,0 +1,390 @@
+"""The ``compass`` command line: train (layout, TensorBoard, continuation, resume, -optimize), enjoy, demo, errors."""
+
+import csv
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.plugins.hparams import plugin_data_pb2
+
+from compass_sb3 import CompassPPO
+from compass_sb3.cli import main as cli_main
+from compass_sb3.enjoy import build_parser as enjoy_parser
+from compass_sb3.enjoy import find_model
+from compass_sb3.enjoy import main as enjoy_main
+from compass_sb3.registration import env_constructor
+from compass_sb3.train import main as train_main
+from compass_sb3.zoo import ConfigError, load_hyperparameters, parse_block
+
+CONFIGS = Path(__file__).parents[1] / "zoo_configs"
+COMPASS_YML = CONFIGS / "compass.yml"
+TINY = "PersistentMonitoringTiny-v0"
+# The tiny block: 4 env copies of M = 2 agents, n_steps 20: one rollout is 160 agent steps.
+ROLLOUT = 4 * 2 * 20
+BUDGET = 10
+METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
+
+
+def train_args(root: Path, *extra: str, n: int = 320) -> list[str]:
+    """Flags of a quiet tiny run writing under ``root``."""
+    return ["--algo", "compass_ppo", "--env", TINY, "-conf", str(COMPASS_YML), "-f", str(root / "logs"),
+            "-n", str(n), "--seed", "0", "--verbose", "0", *extra]  # fmt: skip
+
+
+def experiment(root: Path, n: int = 1) -> Path:
+    return root / "logs" / "compass_ppo" / f"{TINY}_{n}"
+
+
+def events(run: Path) -> EventAccumulator:
+    accumulator = EventAccumulator(str(run), size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+    accumulator.Reload()
+    return accumulator
+
+
+def system_exit_message(argv: list[str], main=train_main) -> str:
+    with pytest.raises(SystemExit) as error:
+        main(argv)
+    return str(error.value)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """One tiny run with every output: TensorBoard, evaluations, checkpoints, -params and --env-kwargs overrides."""
+    root = tmp_path_factory.mktemp("trained")
+    train_main(train_args(root, "-tb", str(root / "runs"), "--eval-freq", "160", "--eval-episodes", "1",
+                          "--save-freq", "160", "-params", "n_epochs:1", "learning_rate:lin_3e-4",
+                          "--env-kwargs", "target_speed:0.5"))  # fmt: skip
+    return root
+
+
+# ----------------------------------------------------------------------------------------- compass train
+def test_train_writes_the_zoo_layout(trained):
+    folder = experiment(trained)
+    assert sorted(p.name for p in (trained / "logs" / "compass_ppo").iterdir()) == [f"{TINY}_1"]
+    assert {p.name for p in folder.iterdir()} == {
+        f"{TINY}.zip",
+        "best_model.zip",
+        "rl_model_160_steps.zip",
+        "rl_model_320_steps.zip",
+        "evaluations.npz",
+        TINY,
+    }
+    assert sorted(p.name for p in (folder / TINY).iterdir()) == ["args.yml", "config.yml"]
+    np.testing.assert_array_equal(np.load(folder / "evaluations.npz")["timesteps"], [160, 320])
+    for name, steps in (("rl_model_160_steps.zip", 160), ("rl_model_320_steps.zip", 320), ("best_model.zip", None)):
+        model = CompassPPO.load(folder / name)
+        assert steps is None or model.num_timesteps == steps, name
+
+
+def test_config_yml_round_trips_with_the_overrides(trained):
+    saved = yaml.safe_load((experiment(trained) / TINY / "config.yml").read_text())
+    block = yaml.safe_load(COMPASS_YML.read_text())[TINY]
+    assert saved == {**block, "n_epochs": 1, "learning_rate": "lin_3e-4", "env_kwargs": {"target_speed": 0.5}}
+    again = parse_block(saved, TINY, CompassPPO, "config.yml")
+    expected = load_hyperparameters(COMPASS_YML, TINY, overrides={"n_epochs": 1, "learning_rate": "lin_3e-4"})
+    assert (again.n_envs, again.n_timesteps, again.policy) == (expected.n_envs, expected.n_timesteps, expected.policy)
+    assert again.env_kwargs == {"target_speed": 0.5}
+    learning_rate = again.algo_kwargs.pop("learning_rate")
+    assert learning_rate(1.0) == pytest.approx(3e-4) and learning_rate(0.5) == pytest.approx(1.5e-4)
+    expected.algo_kwargs.pop("learning_rate")
+    assert again.algo_kwargs == expected.algo_kwargs
+
+    args = yaml.safe_load((experiment(trained) / TINY / "args.yml").read_text())
+    assert args["env"] == TINY and args["n_timesteps"] == 320 and args["conf_file"] == str(COMPASS_YML)
+    assert args["hyperparams"] == ["n_epochs:1", "learning_rate:lin_3e-4"]
+    assert args["env_kwargs"] == ["target_speed:0.5"] and args["trained_agent"] is None
+
+
+def test_the_final_model_loads_with_the_overrides_and_acts(trained):
+    model = CompassPPO.load(experiment(trained) / f"{TINY}.zip")
+    assert model.num_timesteps == 320 and model.n_epochs == 1 and model.team_size == 2
+    assert model.lr_schedule(0.5) == pytest.approx(1.5e-4)
+    assert model.policy.d_model == 32
+    env = env_constructor(TINY, target_speed=0.5)()
+    observations, _ = env.reset(seed=0)
+    steps = 0
+    while env.agents:
+        actions = model.act(observations)
+        assert set(actions) == set(env.agents)
+        assert all(observations[agent]["action_mask"][action] == 1 for agent, action in actions.items())
+        observations, *_ = env.step(actions)
+        steps += 1
+    assert steps == BUDGET
+
+
+def test_tensorboard_gets_sb3_compass_image_and_hparams(trained):
+    (run,) = (trained / "runs").iterdir()
+    assert run.name == f"{TINY}_1"
+    accumulator = events(run)
+    tags = accumulator.Tags()
+    expected = {"rollout/ep_rew_mean", "train/value_loss", "train/learning_rate", "time/fps", "eval/mean_reward"}
+    expected |= {f"compass/{name}" for name in ("team_return", "alpha_info", "curriculum_progress", *METRICS)}
+    assert expected <= set(tags["scalars"])
+    assert [event.step for event in accumulator.Scalars("compass/team_return")] == [160, 320]
+    assert [event.step for event in accumulator.Scalars("eval/mean_reward")] == [160, 320]
+    # The belief picture after each evaluation.
+    assert tags["images"] == ["eval/belief_map"]
+    images = accumulator.Images("eval/belief_map")
+    assert [image.step for image in images] == [160, 320] and images[0].width > 100 and images[0].height > 100
+    # SB3 writes HParam as the three HParams-plugin summaries of torch's `hparams()` (no tensor values).
+    content = accumulator.PluginTagToContent("hparams")
+    assert {"_hparams_/experiment", "_hparams_/session_start_info", "_hparams_/session_end_info"} <= set(content)
+    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"]).session_start_info
+    assert start.hparams["env_id"].string_value == TINY
+    assert start.hparams["n_epochs"].number_value == 1 and start.hparams["learning_rate"].string_value == "lin_3e-4"
+    assert start.hparams["policy_kwargs"].string_value == "dict(d_model=32, n_heads=2)"
+    experiment_info = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
+    metrics = {info.name.tag for info in experiment_info.metric_infos}
+    assert metrics == {"compass/team_return", "compass/avg_unc", "eval/mean_reward"}
+
+
+def test_continuing_with_i_adds_steps_and_extends_the_tensorboard_run(trained, tmp_path):
+    shutil.copytree(trained, tmp_path, dirs_exist_ok=True)
+    first = experiment(tmp_path) / f"{TINY}.zip"
+    train_main(train_args(tmp_path, "-i", str(first), "-tb", str(tmp_path / "runs"), "--eval-freq", "-1"))
+    folder = experiment(tmp_path, 2)  # a second run goes to _2
+    assert sorted(p.name for p in folder.iterdir()) == [TINY, f"{TINY}.zip"]
+    assert yaml.safe_load((folder / TINY / "args.yml").read_text())["trained_agent"] == str(first)
+    model = CompassPPO.load(folder / f"{TINY}.zip")
+    assert 320 + 320 <= model.num_timesteps < 320 + 320 + ROLLOUT and model.num_timesteps % ROLLOUT == 0
+    assert CompassPPO.load(first).num_timesteps == 320
+    # The TensorBoard curve goes on in the same run folder.
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == [f"{TINY}_1"]
+    steps = [event.step for event in events(tmp_path / "runs" / f"{TINY}_1").Scalars("compass/team_return")]
+    assert steps[:2] == [160, 320] and steps[2:] and min(steps[2:]) > 320 and max(steps) == model.num_timesteps
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: with -i, -params/config hyperparameters are ignored (CompassPPO.load gets none of them), "
+    "while the run's config.yml records them",
+)
+def test_continuing_applies_params_overrides(trained, tmp_path):
+    first = experiment(trained) / f"{TINY}.zip"
+    train_main(train_args(tmp_path, "-i", str(first), "--eval-freq", "-1", "-params", "n_epochs:3", n=160))
+    assert yaml.safe_load((experiment(tmp_path) / TINY / "config.yml").read_text())["n_epochs"] == 3
+    assert CompassPPO.load(experiment(tmp_path) / f"{TINY}.zip").n_epochs == 3
+
+
+def test_a_killed_run_leaves_loadable_checkpoints_and_resumes(tmp_path):
+    folder = experiment(tmp_path)
+    command = [sys.executable, "-m", "compass_sb3.train",
+               *train_args(tmp_path, "--save-freq", "80", "--eval-freq", "-1", n=200_000)]  # fmt: skip
+    process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 90
+        while len(list(folder.glob("rl_model_*_steps.zip"))) < 2:
+            assert process.poll() is None, process.stderr.read().decode()
+            assert time.monotonic() < deadline, "no checkpoint within 90 s"
+            time.sleep(0.02)
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=30)
+        process.stderr.close()
+    assert process.returncode == -signal.SIGKILL
+    assert not (folder / f"{TINY}.zip").exists()  # killed before the final save
+    checkpoints = sorted(folder.glob("rl_model_*_steps.zip"), key=lambda p: int(p.name.split("_")[2]))
+    for checkpoint in checkpoints:
+        assert CompassPPO.load(checkpoint).num_timesteps == int(checkpoint.name.split("_")[2]), checkpoint
+    # A save cut short can leave only its hidden temporary file, never a half-written model under a model's name.
+    for path in folder.iterdir():
+        if path.suffix == ".zip" and not path.name.startswith("."):
+            CompassPPO.load(path)
+        else:
+            assert path.name == TINY or (path.name.startswith(".rl_model_") and ".tmp" in path.name), path
+
+    last = checkpoints[-1]
+    steps = int(last.name.split("_")[2])
+    train_main(train_args(tmp_path, "-i", str(last), "--eval-freq", "-1", n=320))
+    resumed = CompassPPO.load(experiment(tmp_path, 2) / f"{TINY}.zip")
+    assert resumed.num_timesteps >= steps + 320 and (resumed.num_timesteps - steps) % ROLLOUT == 0
+
+
+def test_optimize_writes_a_ready_zoo_block_and_the_trials(tmp_path):
+    train_main(train_args(tmp_path, "-optimize", "--n-trials", "1", "--eval-episodes", "1", "--n-evaluations", "1"))
+    folder = experiment(tmp_path)
+    assert sorted(p.name for p in folder.iterdir()) == ["best_hyperparameters.yml", "trials.csv"]
+    assert list(yaml.safe_load((folder / "best_hyperparameters.yml").read_text())) == [TINY]
+    config = load_hyperparameters(folder / "best_hyperparameters.yml", TINY)
+    assert config.n_envs == 4 and config.n_timesteps == 2000 and config.policy == "CompassPolicy"
+    assert config.algo_kwargs["batch_size"] % 2 == 0 and config.algo_kwargs["policy_kwargs"]["d_model"] in (32, 64, 128)
+    with (folder / "trials.csv").open() as stream:
+        (row,) = list(csv.DictReader(stream))
+    assert row["number"] == "0" and row["state"] == "COMPLETE" and math.isfinite(float(row["value"]))
+    assert int(row["d_model"]) == config.algo_kwargs["policy_kwargs"]["d_model"]
+    assert float(row["learning_rate"]) == pytest.approx(config.algo_kwargs["learning_rate"])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: the tuning search space replaces policy_kwargs, so tuning an ablation file drops its switch",
+)
+def test_optimizing_an_ablation_keeps_its_switch(tmp_path):
+    argv = train_args(tmp_path, "-optimize", "--n-trials", "1", "--eval-episodes", "1", "--n-evaluations", "1")
+    argv[argv.index(str(COMPASS_YML))] = str(CONFIGS / "compass_no_presence.yml")
+    train_main(argv)
+    config = load_hyperparameters(experiment(tmp_path) / "best_hyperparameters.yml", TINY)
+    assert config.algo_kwargs["policy_kwargs"].get("presence") is False
+
+
+# ----------------------------------------------------------------------------------------- train: bad flags
+def test_unknown_algo_is_named(tmp_path):
+    message = system_exit_message(train_args(tmp_path) + ["--algo", "a2c"])
+    assert message == "compass train: error: unknown --algo 'a2c'; available: ['compass_ppo']"
+
+
+@pytest.mark.parametrize("flag", ["-params", "--env-kwargs"])
+def test_overrides_without_a_colon_are_refused(tmp_path, flag):
+    message = system_exit_message(train_args(tmp_path, flag, "n_epochs"))
+    assert message == f"compass train: error: {flag}: expected key:value, got 'n_epochs'"
+    assert not (tmp_path / "logs").exists()
+
+
+def test_unknown_env_id_and_unknown_override_key(tmp_path):
+    message = system_exit_message(train_args(tmp_path) + ["--env", "Nope-v0"])
+    assert message.startswith(f"compass train: error: {COMPASS_YML}: no block for env id 'Nope-v0'; blocks: [")
+    assert TINY in message
+    message = system_exit_message(train_args(tmp_path, "-params", "n_epoch:3"))
+    assert message.startswith(f"compass train: error: {COMPASS_YML}:{TINY}: unknown key(s) ['n_epoch']")
+    message = system_exit_message(train_args(tmp_path, "-conf", str(tmp_path / "none.yml")))
+    assert message == f"compass train: error: {tmp_path / 'none.yml'}: no such hyperparameter file"
+
+
+def test_i_with_a_missing_model_is_refused(tmp_path):
+    message = system_exit_message(train_args(tmp_path, "-i", str(tmp_path / "missing.zip"), "--eval-freq", "-1"))
+    assert message == f"compass train: error: -i: no such model file {tmp_path / 'missing.zip'}"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: a refused -i has already created logs/<algo>/<env>_<n>/ (config.yml, args.yml, no model), "
+    "which compass enjoy then picks as the latest experiment",
+)
+def test_a_refused_i_creates_no_experiment_folder(tmp_path):
+    system_exit_message(train_args(tmp_path, "-i", str(tmp_path / "missing.zip"), "--eval-freq", "-1"))
+    assert not (tmp_path / "logs").exists()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: a block key the command line also passes (seed, verbose, tensorboard_log) is accepted by "
+    "the validator, then CompassPPO() raises TypeError 'got multiple values for keyword argument'",
+)
+def test_a_block_setting_seed_trains_or_is_refused_clearly(tmp_path):
+    block = yaml.safe_load(COMPASS_YML.read_text())[TINY] | {"n_envs": 1, "seed": 3}
+    (tmp_path / "seed.yml").write_text(yaml.safe_dump({TINY: block}))
+    argv = train_args(tmp_path, "-conf", str(tmp_path / "seed.yml"), "--eval-freq", "-1", n=40)
+    try:
+        train_main(argv)
+    except SystemExit as error:
+        assert "seed" in str(error) and str(error).startswith("compass train: error: ")
+    else:
+        assert CompassPPO.load(experiment(tmp_path) / f"{TINY}.zip").num_timesteps >= 40
+
+
+# ----------------------------------------------------------------------------------------- compass enjoy
+def test_enjoy_writes_a_gif_and_metrics(trained, tmp_path):
+    out = tmp_path / "videos"
+    enjoy_main(["--env", TINY, "-f", str(trained / "logs"), "-o", str(out), "--seed", "5", "-n", "1",
+                "--env-kwargs", "target_speed:0.5"])  # fmt: skip
+    assert sorted(p.name for p in out.iterdir()) == [f"{TINY}_seed5.gif", f"{TINY}_seed5.json"]
+    with Image.open(out / f"{TINY}_seed5.gif") as gif:
+        assert gif.n_frames == BUDGET + 1 and gif.size[0] > 100
+    metrics = json.loads((out / f"{TINY}_seed5.json").read_text())
+    assert metrics["seed"] == 5 and set(METRICS) | {"team_return"} <= set(metrics)
+    assert all(math.isfinite(metrics[key]) for key in METRICS)
+    assert 0 <= metrics["avg_unc"] and 0 <= metrics["min_visits"] <= metrics["avg_visits"]
+
+
+@pytest.fixture
+def two_experiments(trained, tmp_path) -> Path:
+    """Experiments _1 (the trained run), _2 (a final model only) and _10 (a final model only) under tmp_path."""
+    shutil.copytree(experiment(trained), experiment(tmp_path, 1))
+    for n in (2, 10):
+        experiment(tmp_path, n).mkdir()
+        shutil.copy(experiment(trained) / "rl_model_160_steps.zip", experiment(tmp_path, n) / f"{TINY}.zip")
+    return tmp_path
+
+
+def test_enjoy_selects_the_experiment_and_model(two_experiments):
+    logs = str(two_experiments / "logs")
+
+    def selected(*flags: str) -> Path:
+        return find_model(enjoy_parser().parse_args(["--env", TINY, "-f", logs, *flags]))
+
+    assert selected() == experiment(two_experiments, 10) / f"{TINY}.zip"  # the latest, by number
+    assert selected("--exp-id", "2") == experiment(two_experiments, 2) / f"{TINY}.zip"
+    assert selected("--exp-id", "1", "--load-best") == experiment(two_experiments, 1) / "best_model.zip"
+    checkpoint = selected("--exp-id", "1", "--load-checkpoint", "160")
+    assert checkpoint == experiment(two_experiments, 1) / "rl_model_160_steps.zip"
+    with pytest.raises(ConfigError, match="no model .*_2/best_model.zip"):
+        selected("--exp-id", "2", "--load-best")
+
+    enjoy_main(["--env", TINY, "-f", logs, "--exp-id", "1", "--load-best", "--deterministic"])
+    videos = experiment(two_experiments, 1) / "videos"  # next to the selected model
+    assert sorted(p.name for p in videos.iterdir()) == [f"{TINY}_seed0.gif", f"{TINY}_seed0.json"]
+    assert not (experiment(two_experiments, 10) / "videos").exists()
+
+
+def test_enjoy_errors_name_what_is_missing(two_experiments, tmp_path):
+    logs = str(two_experiments / "logs")
+    message = system_exit_message(["--env", TINY, "-f", logs, "--exp-id", "7"], enjoy_main)
+    assert message == f"compass enjoy: error: no model {experiment(two_experiments, 7) / f'{TINY}.zip'}"
+    message = system_exit_message(["--env", "PersistentMonitoring-v0", "-f", logs], enjoy_main)
+    root = two_experiments / "logs" / "compass_ppo"
+    assert message == f"compass enjoy: error: no experiment of PersistentMonitoring-v0 under {root}"
+    message = system_exit_message(["--env", TINY, "-i", str(tmp_path / "gone.zip")], enjoy_main)
+    assert message == f"compass enjoy: error: -i: no such model file {tmp_path / 'gone.zip'}"
+
+
+# ----------------------------------------------------------------------------------------- compass
+@pytest.mark.parametrize("argv", [[], ["fly"], ["--help"]], ids=["none", "unknown", "help-first"])
+def test_compass_without_a_known_command_prints_usage(argv):
+    with pytest.raises(SystemExit) as error:
+        cli_main(argv)
+    assert str(error.value).startswith("usage: compass {train, enjoy, demo} [options]")
+
+
+def test_compass_dispatches_to_the_subcommand(tmp_path, capsys):
+    message = system_exit_message(["train", *train_args(tmp_path), "--algo", "dqn"], cli_main)
+    assert message == "compass train: error: unknown --algo 'dqn'; available: ['compass_ppo']"
+    with pytest.raises(SystemExit) as error:
+        cli_main(["enjoy", "--help"])
+    assert error.value.code == 0 and "usage: compass enjoy" in capsys.readouterr().out
+
+
+def test_the_compass_console_script_runs_the_demo(tmp_path):
+    script = Path(sys.executable).parent / "compass"
+    assert script.is_file()
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    result = subprocess.run([str(script), "demo", "--out", str(tmp_path / "demo"), "--seed", "1"], env=env,
+                            capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "frames and metrics written to" in result.stdout
+    assert sorted(p.name for p in (tmp_path / "demo").iterdir()) == [
+        "first_frame.png",
+        "last_frame.png",
+        "metrics.json",
+    ]
+    with (
+        Image.open(tmp_path / "demo" / "first_frame.png") as first,
+        Image.open(tmp_path / "demo" / "last_frame.png") as last,
+    ):
+        assert first.size == last.size and first.size[0] > 100
+        assert np.asarray(first).tobytes() != np.asarray(last).tobytes()
+    metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert set(METRICS) | {"team_return"} <= set(metrics)

@@ -39,6 +39,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
 import sklearn  # noqa: E402
+from machine import cpu_model  # noqa: E402  (benchmarks/machine.py, beside this script)
 from sklearn.gaussian_process import GaussianProcessRegressor  # noqa: E402
 from sklearn.gaussian_process.kernels import Matern  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
@@ -58,7 +59,6 @@ WARMUP_EPISODES = 1
 WARMUP_SEED_OFFSET = 1_000_000
 MATERN_NU = 1.5
 NS_PER_MS = 1e6
-CPUINFO_PATH = "/proc/cpuinfo"
 
 
 class SklearnRefitReference:
@@ -210,18 +210,6 @@ def benchmark(n_nodes: int, episodes: int, seed: int) -> Timings:
     env.close()
     reference_env.close()
     return timings
-
-
-def cpu_model() -> str:
-    """The CPU model name from /proc/cpuinfo (falls back to ``platform.processor()``)."""
-    try:
-        with open(CPUINFO_PATH, encoding="utf-8") as cpuinfo:
-            for line in cpuinfo:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def header(args: argparse.Namespace) -> str:

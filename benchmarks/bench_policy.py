@@ -56,6 +56,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 import stable_baselines3  # noqa: E402
 import torch  # noqa: E402
+from machine import cpu_model  # noqa: E402  (benchmarks/machine.py, beside this script)
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
@@ -90,7 +91,6 @@ NS_PER_S = 1e9
 BYTES_PER_MB = 2**20
 # ru_maxrss is in KiB on Linux.
 MAXRSS_BYTES = 1024
-CPUINFO_PATH = "/proc/cpuinfo"
 BUFFER_ARRAYS = ("actions", "rewards", "returns", "values", "log_probs", "advantages", "episode_starts")
 
 Observations = dict[str, dict[str, np.ndarray]]
@@ -349,18 +349,6 @@ def memory_table(model: CompassPPO, rss_after_decisions_mb: float) -> str:
 
 
 # ------------------------------------------------------------------------------------------------------- main
-def cpu_model() -> str:
-    """The CPU model name from /proc/cpuinfo (falls back to ``platform.processor()``)."""
-    try:
-        with open(CPUINFO_PATH, encoding="utf-8") as cpuinfo:
-            for line in cpuinfo:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def load_average() -> str:
     """The 1, 5 and 15 minute load averages."""
     return ", ".join(f"{load:.2f}" for load in os.getloadavg())

@@ -106,8 +106,8 @@ class CompassPolicy(ActorCriticPolicy):
             optimizer_kwargs=optimizer_kwargs,
         )
 
-    def _build(self, lr_schedule: Schedule) -> None:
-        encoder_kwargs = dict(
+    def _encoder_kwargs(self) -> dict[str, Any]:
+        return dict(
             d_model=self.d_model,
             n_heads=self.n_heads,
             n_layers=self.n_layers,
@@ -116,6 +116,9 @@ class CompassPolicy(ActorCriticPolicy):
             spatial_attention=self.spatial_attention,
             temporal_attention=self.temporal_attention,
         )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        encoder_kwargs = self._encoder_kwargs()
         state_size = self.layout.state_size if self.centralized_critic else 0
         n_networks = 1 if self.share_parameters else self.layout.n_agents
         self.networks = nn.ModuleList(
@@ -130,13 +133,7 @@ class CompassPolicy(ActorCriticPolicy):
                        "share_features_extractor", "normalize_images"):  # fmt: skip
             data.pop(unused, None)
         data.update(
-            d_model=self.d_model,
-            n_heads=self.n_heads,
-            n_layers=self.n_layers,
-            ff_dim=self.ff_dim,
-            presence=self.presence,
-            spatial_attention=self.spatial_attention,
-            temporal_attention=self.temporal_attention,
+            **self._encoder_kwargs(),
             share_parameters=self.share_parameters,
             centralized_critic=self.centralized_critic,
         )

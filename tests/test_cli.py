@@ -4,6 +4,7 @@ import csv
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -356,7 +357,8 @@ def test_enjoy_errors_name_what_is_missing(two_experiments, tmp_path):
 def test_compass_without_a_known_command_prints_usage(argv):
     with pytest.raises(SystemExit) as error:
         cli_main(argv)
-    assert str(error.value).startswith("usage: compass {train, enjoy, demo} [options]")
+    match = re.match(r"usage: compass \{(.*)\} \[options\]", str(error.value))
+    assert match and {"train", "enjoy", "demo"} <= set(match.group(1).split(", ")), error.value
 
 
 def test_compass_dispatches_to_the_subcommand(tmp_path, capsys):
@@ -368,23 +370,21 @@ def test_compass_dispatches_to_the_subcommand(tmp_path, capsys):
 
 
 def test_the_compass_console_script_runs_the_demo(tmp_path):
+    """``compass demo`` (a brief tiny training run, then ``compass eval`` against the baselines), kept short."""
     script = Path(sys.executable).parent / "compass"
     assert script.is_file()
-    env = {**os.environ, "MPLBACKEND": "Agg"}
-    result = subprocess.run([str(script), "demo", "--out", str(tmp_path / "demo"), "--seed", "1"], env=env,
-                            capture_output=True, text=True, timeout=120)  # fmt: skip
+    out = tmp_path / "demo"
+    result = subprocess.run([str(script), "demo", "--out", str(out), "-n", "320", "--runs", "1"],
+                            env={**os.environ, "MPLBACKEND": "Agg"}, capture_output=True, text=True,
+                            timeout=180)  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert "frames and metrics written to" in result.stdout
-    assert sorted(p.name for p in (tmp_path / "demo").iterdir()) == [
-        "first_frame.png",
-        "last_frame.png",
-        "metrics.json",
-    ]
-    with (
-        Image.open(tmp_path / "demo" / "first_frame.png") as first,
-        Image.open(tmp_path / "demo" / "last_frame.png") as last,
-    ):
-        assert first.size == last.size and first.size[0] > 100
-        assert np.asarray(first).tobytes() != np.asarray(last).tobytes()
-    metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
-    assert set(METRICS) | {"team_return"} <= set(metrics)
+    assert f"TensorBoard: tensorboard --logdir {out / 'runs'}" in result.stdout and "COMPASS" in result.stdout
+    assert CompassPPO.load(out / "logs" / "compass_ppo" / f"{TINY}_1" / f"{TINY}.zip").num_timesteps == 320
+    assert list((out / "runs" / f"{TINY}_1").glob("events.out.tfevents.*"))
+    eval_files = {"runs.csv", "table1.md", "table2.md", "fig3_uncertainty.png", "fig1_episode.png"}
+    assert eval_files <= {p.name for p in (out / "eval").iterdir()}
+    for figure in ("fig3_uncertainty.png", "fig1_episode.png"):
+        with Image.open(out / "eval" / figure) as image:
+            assert image.size[0] > 100 and image.size[1] > 100, figure
+    table = (out / "eval" / "table1.md").read_text()
+    assert all(method in table for method in ("COMPASS", "Auction", "Coverage", "Random"))

@@ -12,7 +12,7 @@ import yaml
 
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3.registration import ENV_IDS, env_constructor
-from compass_sb3.train import build_vec_env
+from compass_sb3.train import build_parser, build_vec_env
 from compass_sb3.train import main as train_main
 from compass_sb3.zoo import (
     ZOO_KEYS,
@@ -62,6 +62,12 @@ def test_every_shipped_file_has_the_three_registered_blocks():
     assert {path.name for path in CONFIGS.glob("*.yml")} == {"compass.yml", *ABLATIONS}
     for path in CONFIGS.glob("*.yml"):
         assert set(yaml.safe_load(path.read_text())) == set(ENV_IDS), path
+
+
+def test_the_default_config_is_the_packaged_compass_yml():
+    default = build_parser().parse_args([]).conf_file
+    assert default.is_file() and default.read_text() == COMPASS_YML.read_text()
+    assert load_hyperparameters(default, TINY).algo_kwargs == load_hyperparameters(COMPASS_YML, TINY).algo_kwargs
 
 
 @pytest.mark.parametrize("name, env_id", CONFIG_BLOCKS, ids=[f"{n}:{e}" for n, e in CONFIG_BLOCKS])

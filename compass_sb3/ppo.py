@@ -123,8 +123,6 @@ class CompassPPO(PPO):
         self.schedule = LinearCurriculum()
         if torch_threads is not None:
             torch.set_num_threads(torch_threads)
-        if isinstance(learning_rate, (int, float)) and lr_decay != 1:
-            learning_rate = ExponentialSchedule(float(learning_rate), lr_decay)
         self.team_size = 1
         if env is not None:
             env = self._wrap_team_env(env)
@@ -151,6 +149,13 @@ class CompassPPO(PPO):
             **kwargs,
         )
         self.team_episodes: deque[dict[str, float]] = deque(maxlen=STATS_WINDOW)
+
+    def _setup_lr_schedule(self) -> None:
+        """A number ``learning_rate`` decays exponentially by ``lr_decay`` (also when set on ``load``)."""
+        if isinstance(self.learning_rate, (int, float)) and self.lr_decay != 1:
+            self.lr_schedule = ExponentialSchedule(float(self.learning_rate), self.lr_decay)
+        else:
+            super()._setup_lr_schedule()
 
     def _wrap_team_env(self, env: GymEnv) -> TeamRewardWrapper:
         if not isinstance(env, VecEnv):

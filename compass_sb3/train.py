@@ -106,6 +106,12 @@ def build_vec_env(config: Hyperparameters, n_envs: int, seed: int | None, num_cp
     return vec_env
 
 
+def build_eval_env(config: Hyperparameters, seed: int) -> TeamRewardWrapper:
+    """One env copy (so ``num_envs`` = M), wrapped as the training env is, with the env's own fixed weights."""
+    monitored = VecMonitor(build_vec_env(config, 1, seed))
+    return TeamRewardWrapper(monitored, monitored.num_envs, LinearCurriculum().weights(1.0))
+
+
 class AtomicCheckpointCallback(CheckpointCallback):
     """SB3's checkpoints, written atomically by ``CompassPPO.save``; ``save_freq`` given in agent steps."""
 
@@ -155,14 +161,11 @@ def make_callbacks(args: argparse.Namespace, config: Hyperparameters, save_path:
     if args.save_freq > 0:
         callbacks.append(AtomicCheckpointCallback(args.save_freq, save_path, num_envs))
     if args.eval_freq > 0:
-        # One env copy, so num_envs = M; wrapped as the training env is (with the env's own, fixed weights).
-        monitored = VecMonitor(build_vec_env(config, 1, seed + 10_000))
-        agents = monitored.num_envs
-        eval_env = TeamRewardWrapper(monitored, agents, LinearCurriculum().weights(1.0))
+        eval_env = build_eval_env(config, seed + 10_000)
         callbacks.append(
             EvalCallback(
                 eval_env,
-                n_eval_episodes=args.eval_episodes * agents,
+                n_eval_episodes=args.eval_episodes * eval_env.num_envs,
                 eval_freq=max(args.eval_freq // num_envs, 1),
                 best_model_save_path=str(save_path),
                 log_path=str(save_path),
@@ -188,20 +191,24 @@ def run(args: argparse.Namespace) -> Path:
 
         return optimize(args, config, n_timesteps, seed)
 
-    save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
-    write_yaml(save_path / args.env / "config.yml", config.raw)
-    write_yaml(save_path / args.env / "args.yml", plain_args(args))
+    if args.trained_agent is not None and not args.trained_agent.is_file():
+        raise ConfigError(f"-i: no such model file {args.trained_agent}")
     vec_env = build_vec_env(config, config.n_envs, seed, args.num_cpus)
     tensorboard_log = args.tensorboard_log or None
     if args.trained_agent is not None:
-        if not args.trained_agent.is_file():
-            raise ConfigError(f"-i: no such model file {args.trained_agent}")
-        model = algo.load(args.trained_agent, env=vec_env, tensorboard_log=tensorboard_log, verbose=args.verbose)
+        # As the zoo: the config's hyperparameters apply to the loaded model; its architecture stays as trained.
+        continued = {key: value for key, value in config.algo_kwargs.items() if key != "policy_kwargs"}
+        model = algo.load(args.trained_agent, env=vec_env, tensorboard_log=tensorboard_log, verbose=args.verbose,
+                          **continued)  # fmt: skip
         reset_num_timesteps = False
     else:
         model = algo(config.policy, vec_env, tensorboard_log=tensorboard_log, seed=seed, verbose=args.verbose,
                      **config.algo_kwargs)  # fmt: skip
         reset_num_timesteps = True
+    # The experiment folder appears only once the env and the model are built, so a refused run leaves none.
+    save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
+    write_yaml(save_path / args.env / "config.yml", config.raw)
+    write_yaml(save_path / args.env / "args.yml", plain_args(args))
     callbacks = make_callbacks(args, config, save_path, vec_env.num_envs, seed)
     if args.verbose:
         print(f"Saving to {save_path}")
@@ -220,7 +227,7 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         run(args)
-    except ConfigError as error:
+    except ValueError as error:  # ConfigError, and the bad values the env, policy or algorithm refuse
         raise SystemExit(f"compass train: error: {error}") from None
 
 

@@ -14,13 +14,15 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
-from stable_baselines3.common.vec_env import VecMonitor
 
-from compass_sb3.zoo import Hyperparameters, algorithm, parse_block
+from compass_sb3.zoo import Hyperparameters, algorithm, format_policy_kwargs, parse_block
 
 
-def sample_compass_ppo_params(trial: Any, n_agents: int) -> dict[str, Any]:
-    """The search space: PPO's usual knobs and the network's size (batch sizes stay multiples of M)."""
+def sample_compass_ppo_params(trial: Any, n_agents: int, policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The search space: PPO's usual knobs and the network's size (batch sizes stay multiples of M).
+
+    The block's other policy keywords (an ablation's switch, say) are kept.
+    """
     d_model = trial.suggest_categorical("d_model", [32, 64, 128])
     return {
         "learning_rate": trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True),
@@ -29,7 +31,7 @@ def sample_compass_ppo_params(trial: Any, n_agents: int) -> dict[str, Any]:
         "ent_coef": trial.suggest_float("ent_coef", 1e-4, 5e-2, log=True),
         "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
         "gae_lambda": trial.suggest_categorical("gae_lambda", [0.9, 0.95, 0.98]),
-        "policy_kwargs": f"dict(d_model={d_model}, n_heads=4)",
+        "policy_kwargs": format_policy_kwargs({**policy_kwargs, "d_model": d_model, "n_heads": 4}),
     }
 
 
@@ -67,7 +69,7 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
     """Run the study; returns the folder with ``best_hyperparameters.yml``."""
     import optuna
 
-    from compass_sb3.train import build_vec_env, next_experiment_folder, write_yaml
+    from compass_sb3.train import build_eval_env, build_vec_env, next_experiment_folder, write_yaml
 
     algo = algorithm(args.algo)
     save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
@@ -82,12 +84,12 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
     def objective(trial: Any) -> float:
         vec_env = build_vec_env(config, config.n_envs, seed + trial.number)
         n_agents = vec_env.num_envs // config.n_envs
-        sampled = sample_compass_ppo_params(trial, n_agents)
+        sampled = sample_compass_ppo_params(trial, n_agents, config.algo_kwargs.get("policy_kwargs", {}))
         block = {**config.raw, **sampled}
         trial_config = parse_block(block, config.env_id, algo, f"trial {trial.number}")
         trial.set_user_attr("block", {k: v for k, v in block.items() if k != "n_timesteps"})
         model = algo(trial_config.policy, vec_env, seed=seed + trial.number, verbose=0, **trial_config.algo_kwargs)
-        eval_env = VecMonitor(build_vec_env(config, 1, seed + 10_000))
+        eval_env = build_eval_env(config, seed + 10_000)
         eval_freq = max(n_timesteps // args.n_evaluations // vec_env.num_envs, 1)
         callback = TrialEvalCallback(eval_env, trial, args.eval_episodes * eval_env.num_envs, eval_freq)
         try:

@@ -47,6 +47,8 @@ ZOO_KEYS = (
     "env_kwargs",
     "frame_stack",
 )
+# Algorithm keywords the command line sets itself (--seed, --verbose, -tb), refused in a block.
+COMMAND_LINE_KEYS = {"seed": "--seed", "verbose": "--verbose", "tensorboard_log": "-tb"}
 # Keys whose value may be a ``lin_<initial>`` string, as in the zoo.
 SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
 # Names a policy_kwargs string may use besides literals.
@@ -174,6 +176,10 @@ def _check_type(where: str, key: str, value: Any, default: Any) -> None:
 def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], where: str) -> Hyperparameters:
     """Validate a block and split it into what the zoo reads and what the algorithm takes."""
     parameters = _algo_parameters(algo)
+    owned = sorted(key for key in block if key in COMMAND_LINE_KEYS)
+    if owned:
+        flags = ", ".join(f"{key} ({COMMAND_LINE_KEYS[key]})" for key in owned)
+        raise ConfigError(f"{where}: {owned} are set on the command line, not in a block: {flags}")
     unknown = sorted(key for key in block if key not in ZOO_KEYS and key not in parameters)
     if unknown:
         raise ConfigError(
@@ -224,7 +230,12 @@ def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], wher
 
 
 def parse_schedule(value: str, where: str, key: str) -> LinearSchedule | float:
-    """``lin_<initial>``: a schedule from ``initial`` to 0 over training, as the zoo reads it; other strings fail."""
+    """``lin_<initial>``: a schedule from ``initial`` to 0 over training, as the zoo reads it; a number written as a
+    string (YAML reads ``1e-4`` so) is that number; other strings fail."""
+    try:
+        return float(value)
+    except ValueError:
+        pass
     if value.startswith("lin_"):
         try:
             initial = float(value[len("lin_") :])
@@ -237,14 +248,31 @@ def parse_schedule(value: str, where: str, key: str) -> LinearSchedule | float:
 def parse_policy_kwargs(value: Any, where: str) -> dict[str, Any]:
     """A ``dict(...)`` string (or a YAML mapping) of literals and known names, never evaluated as code."""
     if isinstance(value, dict):
-        return dict(value)
+        return {key: _resolve_name(item, where) for key, item in value.items()}
     if not isinstance(value, str):
         raise ConfigError(f"{where}: policy_kwargs must be a dict(...) string or a mapping, got {value!r}")
     try:
         tree = ast.parse(value, mode="eval").body
     except SyntaxError as error:
         raise ConfigError(f"{where}: policy_kwargs is not a dict(...) expression: {value!r}") from error
-    return _literal(tree, where, value)
+    parsed = _literal(tree, where, value)
+    if not isinstance(parsed, dict):
+        raise ConfigError(f"{where}: policy_kwargs must be a dict(...) expression, got {value!r}")
+    return parsed
+
+
+def _resolve_name(value: Any, where: str) -> Any:
+    """A known name written as a string in a YAML mapping (``optimizer_class: th.optim.AdamW``) becomes the class."""
+    if isinstance(value, str) and value in POLICY_KWARGS_NAMES:
+        return POLICY_KWARGS_NAMES[value]
+    return value
+
+
+def format_policy_kwargs(kwargs: dict[str, Any]) -> str:
+    """The ``dict(...)`` string of literal policy keywords (what :func:`parse_policy_kwargs` reads back)."""
+    names = {value: name for name, value in POLICY_KWARGS_NAMES.items() if name.startswith(("nn.", "optim."))}
+    parts = [f"{key}={names[value] if value in names else repr(value)}" for key, value in kwargs.items()]
+    return f"dict({', '.join(parts)})"
 
 
 def _literal(node: ast.AST, where: str, text: str) -> Any:

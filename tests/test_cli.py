@@ -166,11 +166,6 @@ def test_continuing_with_i_adds_steps_and_extends_the_tensorboard_run(trained, t
     assert steps[:2] == [160, 320] and steps[2:] and min(steps[2:]) > 320 and max(steps) == model.num_timesteps
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: with -i, -params/config hyperparameters are ignored (CompassPPO.load gets none of them), "
-    "while the run's config.yml records them",
-)
 def test_continuing_applies_params_overrides(trained, tmp_path):
     first = experiment(trained) / f"{TINY}.zip"
     train_main(train_args(tmp_path, "-i", str(first), "--eval-freq", "-1", "-params", "n_epochs:3", n=160))
@@ -230,10 +225,6 @@ def test_optimize_writes_a_ready_zoo_block_and_the_trials(tmp_path):
     assert float(row["learning_rate"]) == pytest.approx(config.algo_kwargs["learning_rate"])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: the tuning search space replaces policy_kwargs, so tuning an ablation file drops its switch",
-)
 def test_optimizing_an_ablation_keeps_its_switch(tmp_path):
     argv = train_args(tmp_path, "-optimize", "--n-trials", "1", "--eval-episodes", "1", "--n-evaluations", "1")
     argv[argv.index(str(COMPASS_YML))] = str(CONFIGS / "compass_no_presence.yml")
@@ -270,21 +261,11 @@ def test_i_with_a_missing_model_is_refused(tmp_path):
     assert message == f"compass train: error: -i: no such model file {tmp_path / 'missing.zip'}"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: a refused -i has already created logs/<algo>/<env>_<n>/ (config.yml, args.yml, no model), "
-    "which compass enjoy then picks as the latest experiment",
-)
 def test_a_refused_i_creates_no_experiment_folder(tmp_path):
     system_exit_message(train_args(tmp_path, "-i", str(tmp_path / "missing.zip"), "--eval-freq", "-1"))
     assert not (tmp_path / "logs").exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: a block key the command line also passes (seed, verbose, tensorboard_log) is accepted by "
-    "the validator, then CompassPPO() raises TypeError 'got multiple values for keyword argument'",
-)
 def test_a_block_setting_seed_trains_or_is_refused_clearly(tmp_path):
     block = yaml.safe_load(COMPASS_YML.read_text())[TINY] | {"n_envs": 1, "seed": 3}
     (tmp_path / "seed.yml").write_text(yaml.safe_dump({TINY: block}))

@@ -191,16 +191,11 @@ def test_policy_kwargs_may_be_a_yaml_mapping(tmp_path):
     assert model.policy.d_model == 16 and model.policy.presence is False
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: a YAML-mapping policy_kwargs is returned as is; known names such as optim.AdamW stay strings",
-)
 def test_policy_kwargs_mapping_resolves_known_names():
     parsed = parse_policy_kwargs({"d_model": 16, "optimizer_class": "optim.AdamW"}, "w")
     assert parsed["optimizer_class"] is torch.optim.AdamW
 
 
-@pytest.mark.xfail(strict=True, reason="bug: a policy_kwargs string that is not a dict (a list, a number) is accepted")
 @pytest.mark.parametrize("text", ["[1, 2]", "5"])
 def test_policy_kwargs_must_be_a_dict(text):
     with pytest.raises(ConfigError, match="policy_kwargs"):

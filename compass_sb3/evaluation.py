@@ -32,6 +32,15 @@ LEARNED_METHODS = ("compass", "stamp_star", "no_presence", "no_spatial_attention
 HEURISTIC_METHODS = ("auction", "coverage", "random")
 METHODS = LEARNED_METHODS + HEURISTIC_METHODS
 ABLATIONS = ("compass", "no_presence", "no_spatial_attention", "no_temporal_attention")
+# The policy switches that identify a learned method's architecture.
+METHOD_SWITCHES = {
+    "compass": dict(presence=True, spatial_attention=True, temporal_attention=True, share_parameters=True,
+                    centralized_critic=True),
+    "stamp_star": dict(share_parameters=False, centralized_critic=False),
+    "no_presence": dict(presence=False),
+    "no_spatial_attention": dict(spatial_attention=False),
+    "no_temporal_attention": dict(temporal_attention=False),
+}  # fmt: skip
 LABELS = {
     "compass": "COMPASS",
     "stamp_star": "STAMP*",
@@ -111,6 +120,9 @@ def evaluate_run(spec: RunSpec, model_path: str | None) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     policy = make_team_policy(spec.method, model_path)
+    # Learned methods sample their moves from torch's RNG: seeding it per run (after loading, which seeds it too)
+    # makes a run's result independent of what its worker ran before, so resumed or re-scheduled runs agree.
+    torch.manual_seed(spec.seed)
     env = persistent_monitoring_v0.parallel_env(**spec.env_kwargs(), track_metrics=True)
     observations, infos = env.reset(seed=spec.seed)
     policy.reset(observations, seed=spec.seed)
@@ -136,27 +148,50 @@ def evaluate_run(spec: RunSpec, model_path: str | None) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------- results file
 def read_results(path: Path) -> list[dict[str, Any]]:
-    """Rows of ``runs.csv``; a line cut short by an interruption is dropped."""
+    """Rows of ``runs.csv``; a line cut short by an interruption (or glued to one) is dropped."""
     if not path.is_file():
         return []
     rows = []
     with path.open(newline="") as stream:
         for row in csv.DictReader(stream):
-            if None in row.values() or len(row) != len(RESULT_COLUMNS) or not row["unc_over_time"]:
-                continue
-            parsed: dict[str, Any] = dict(row)
-            for name in ("n_nodes", "n_agents", "n_targets", "budget", "run", "seed"):
-                parsed[name] = int(row[name])
-            for name in (*EPISODE_METRICS, "team_return", "inference_ms"):
-                parsed[name] = float(row[name])
-            parsed["unc_over_time"] = np.array([float(u) for u in row["unc_over_time"].split()])
-            rows.append(parsed)
+            parsed = _parse_row(row)
+            if parsed is not None:
+                rows.append(parsed)
     return rows
 
 
+def _parse_row(row: dict[str, str | None]) -> dict[str, Any] | None:
+    """A well-formed row with its numbers, or None: every field present, numeric, one Avg Unc per step."""
+    if len(row) != len(RESULT_COLUMNS) or any(value in (None, "") for value in row.values()):
+        return None
+    parsed: dict[str, Any] = dict(row)
+    try:
+        for name in ("n_nodes", "n_agents", "n_targets", "budget", "run", "seed"):
+            parsed[name] = int(row[name])
+        for name in (*EPISODE_METRICS, "team_return", "inference_ms"):
+            parsed[name] = float(row[name])
+        parsed["unc_over_time"] = np.array([float(u) for u in row["unc_over_time"].split()])
+    except ValueError:
+        return None
+    if parsed["method"] not in METHODS or len(parsed["unc_over_time"]) != parsed["budget"] + 1:
+        return None
+    return parsed
+
+
 def append_row(path: Path, row: dict[str, Any], columns: tuple[str, ...]) -> None:
-    """Append one line and flush it to disk, writing the header first for a new file."""
+    """Append one line and flush it to disk, writing the header first for a new file.
+
+    A last line cut by an interruption is first closed with a line end, so that the new row starts a line of its
+    own (the cut line is then dropped by :func:`read_results`).
+    """
     new = not path.is_file() or path.stat().st_size == 0
+    if not new:
+        with path.open("rb") as stream:
+            stream.seek(-1, os.SEEK_END)
+            unterminated = stream.read(1) != b"\n"
+        if unterminated:
+            with path.open("a", newline="") as stream:
+                stream.write("\r\n")
     with path.open("a", newline="") as stream:
         writer = csv.DictWriter(stream, fieldnames=columns)
         if new:
@@ -187,6 +222,9 @@ def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpe
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; methods: {list(METHODS)}")
+    unused = sorted(set(models) - set(methods))
+    if unused:
+        raise ValueError(f"--models names {unused}, which --methods does not include")
     for spec in {s.env_kwargs().__repr__(): s for s in settings}.values():
         persistent_monitoring_v0.parallel_env(**spec.env_kwargs())  # raises ValueError naming the keyword
     runnable = []
@@ -203,6 +241,9 @@ def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpe
         model = _load_model(str(path))
         if not isinstance(model.policy, CompassPolicy):
             raise ValueError(f"--models {method}: {path} holds a {type(model.policy).__name__}, not a CompassPolicy")
+        switches = {name: getattr(model.policy, name) for name in METHOD_SWITCHES[method]}
+        if switches != METHOD_SWITCHES[method]:
+            raise ValueError(f"--models {method}: {path} is a policy with {switches}, not {METHOD_SWITCHES[method]}")
         trained_targets = model.policy.layout.n_targets
         wrong = sorted({s.n_targets for s in settings if s.n_targets != trained_targets})
         if wrong:
@@ -247,7 +288,8 @@ def run_all(specs: list[RunSpec], models: dict[str, str], out: Path, workers: in
                 append_row(out / "runs.csv", future.result(), RESULT_COLUMNS)
             except Exception as error:  # one broken run must not lose the others
                 failures += 1
-                append_row(out / "errors.csv", {**asdict(spec), "error": repr(error)}, (*asdict(spec), "error"))
+                message = f"{type(error).__name__}: {error}"
+                append_row(out / "errors.csv", {**asdict(spec), "error": message}, (*asdict(spec), "error"))
     return failures
 
 
@@ -410,6 +452,9 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         models = parse_models(args.models)
+        for name in ("runs", "workers"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
         if tuple(args.default_setting) not in {(k, m) for k in args.nodes for m in args.agents}:
             raise ValueError(f"--default-setting {args.default_setting} is not in --nodes x --agents")
         probe = plan_runs(args, list(HEURISTIC_METHODS[:1]))

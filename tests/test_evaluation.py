@@ -1,0 +1,414 @@
+"""``compass eval``: determinism, common random numbers, workers, resuming, failed runs, bad input, tables, figures."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from compass_sb3 import CompassPPO, make_vec_env
+from compass_sb3 import evaluation as ev
+
+TRAIN_ENV = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=5)
+TINY_NET = dict(d_model=32, n_heads=2)
+# Table I's grid: two K, two M (one agent included), run 2 only at the default setting (for Fig. 3).
+GRID = ["--nodes", "30", "40", "--agents", "1", "2", "--targets", "2", "--budget", "10", "--runs", "2",
+        "--fig3-runs", "3", "--default-setting", "30", "2", "--seed", "500"]  # fmt: skip
+METHODS = ["compass", "no_presence", "auction", "coverage", "random"]
+HEURISTIC = ("auction", "coverage", "random")
+LABEL = {"compass": "COMPASS", "no_presence": "No PresenceInfo", "auction": "Auction", "coverage": "Coverage",
+         "random": "Random"}  # fmt: skip
+N_RUNS = len(METHODS) * (3 * 2 + 3)  # three settings with runs 0-1, the default one with runs 0-2
+# One small setting for the quick checks.
+SMALL = ["--nodes", "30", "--agents", "2", "--targets", "2", "--budget", "10", "--runs", "1", "--fig3-runs", "0",
+         "--default-setting", "30", "2"]  # fmt: skip
+
+
+def evaluate(out: Path, *extra: str, methods=METHODS, models=None, workers: int = 1, grid=GRID) -> str:
+    """Run ``compass eval`` in this process; returns what it printed."""
+    argv = ["--methods", *methods, *grid, "--out", str(out), "--workers", str(workers), "--no-progress", *extra]
+    if models:
+        argv += ["--models", *(f"{method}={path}" for method, path in models.items())]
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        ev.main(argv)
+    return printed.getvalue()
+
+
+def raw_rows(path: Path) -> list[dict[str, str]]:
+    """The lines of ``runs.csv`` as strings, read without the module under test."""
+    with path.open(newline="") as stream:
+        return list(csv.DictReader(stream))
+
+
+def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    return [{key: value for key, value in row.items() if key != "inference_ms"} for row in rows]
+
+
+def key(row: dict) -> tuple:
+    return tuple(str(row[name]) for name in ev.KEY_COLUMNS)
+
+
+def train_tiny(path: Path, **policy_kwargs) -> str:
+    model = CompassPPO(
+        "CompassPolicy",
+        make_vec_env(2, TRAIN_ENV, seed=0),
+        n_steps=5,
+        batch_size=10,
+        n_epochs=1,
+        seed=0,
+        policy_kwargs={**TINY_NET, **policy_kwargs},
+    )
+    model.learn(20)
+    model.save(path)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> dict[str, str]:
+    folder = tmp_path_factory.mktemp("models")
+    return {
+        "compass": train_tiny(folder / "compass.zip"),
+        "no_presence": train_tiny(folder / "no_presence.zip", presence=False),
+    }
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, models) -> tuple[Path, str]:
+    """One full evaluation: five methods (two learned) on the grid, one worker."""
+    out = tmp_path_factory.mktemp("reference")
+    return out, evaluate(out, models=models)
+
+
+@pytest.fixture(scope="module")
+def two_workers(tmp_path_factory) -> tuple[Path, str]:
+    """The heuristics on the same grid with two workers; COMPASS asked for without a model file."""
+    out = tmp_path_factory.mktemp("two_workers")
+    return out, evaluate(out, methods=["compass", *HEURISTIC], workers=2)
+
+
+# ------------------------------------------------------------------------------------------ the runs
+def test_every_planned_run_is_in_runs_csv_once(reference):
+    out, printed = reference
+    assert f"0 of {N_RUNS} runs already" in printed
+    rows = ev.read_results(out / "runs.csv")
+    assert len(rows) == N_RUNS == len(raw_rows(out / "runs.csv"))
+    assert len({key(row) for row in rows}) == N_RUNS
+    for row in rows:
+        assert row["run"] < (3 if (row["n_nodes"], row["n_agents"]) == (30, 2) else 2)
+        assert row["seed"] == 500 + row["run"]
+        assert (row["n_targets"], row["budget"]) == (2, 10)
+        assert len(row["unc_over_time"]) == 10 + 1  # the reset and every decision step
+        assert np.all((row["unc_over_time"] > 0) & (row["unc_over_time"] <= 1.0 + 1e-6))
+        assert row["avg_unc"] == pytest.approx(row["unc_over_time"].mean(), abs=1e-4)
+        assert 0 <= row["min_visits"] <= row["avg_visits"] and row["inference_ms"] > 0
+
+
+def test_every_method_meets_the_same_episodes(reference):
+    out, _ = reference
+    episodes = {}
+    for row in raw_rows(out / "runs.csv"):
+        setting_run = (row["n_nodes"], row["n_agents"], row["run"])
+        # Same seed, and the same episode: Avg Unc after the reset, before any decision, is the same for all.
+        episodes.setdefault(setting_run, set()).add((row["seed"], row["unc_over_time"].split()[0]))
+    assert len(episodes) == N_RUNS // len(METHODS)
+    assert all(len(methods_saw) == 1 for methods_saw in episodes.values()), episodes
+    for n_nodes, n_agents in [("30", "1"), ("30", "2"), ("40", "1"), ("40", "2")]:
+        first, second = episodes[(n_nodes, n_agents, "0")], episodes[(n_nodes, n_agents, "1")]
+        assert first != second  # another run is another episode
+
+
+def test_two_fresh_evaluations_give_the_same_runs(reference, models, tmp_path):
+    out, _ = reference
+    evaluate(tmp_path, models=models)
+    # Identical line by line, learned methods included (one worker: the same runs in the same order), except the
+    # wall-clock inference time.
+    assert without_timing(raw_rows(tmp_path / "runs.csv")) == without_timing(raw_rows(out / "runs.csv"))
+
+
+def test_two_workers_give_the_same_rows_as_one(reference, two_workers):
+    (one, _), (two, _) = reference, two_workers
+    heuristic_rows = [row for row in raw_rows(one / "runs.csv") if row["method"] in HEURISTIC]
+    rows = raw_rows(two / "runs.csv")
+    assert len(rows) == len(heuristic_rows) == 3 * N_RUNS // len(METHODS)
+    assert sorted(map(str, without_timing(rows))) == sorted(map(str, without_timing(heuristic_rows)))
+
+
+def test_a_learned_method_without_a_model_file_is_skipped_not_replaced(two_workers):
+    out, printed = two_workers
+    assert "skipping compass: no model file" in printed
+    assert {row["method"] for row in raw_rows(out / "runs.csv")} == set(HEURISTIC)
+    header = (out / "table1.md").read_text().splitlines()[0]
+    assert "COMPASS" not in header and "Auction M=1" in header
+
+
+def test_a_resumed_learned_run_matches_the_uninterrupted_one(reference, models, tmp_path):
+    out, _ = reference
+    rows = raw_rows(out / "runs.csv")
+    missing = next(row for row in rows if row["method"] == "compass" and row["run"] == "1")
+    with (tmp_path / "runs.csv").open("w", newline="") as stream:
+        writer = csv.DictWriter(stream, fieldnames=ev.RESULT_COLUMNS)
+        writer.writeheader()
+        writer.writerows(row for row in rows if row is not missing)
+    argv = ["--methods", *METHODS, *GRID, "--out", str(tmp_path)]
+    specs = ev.plan_runs(ev.build_parser().parse_args(argv), METHODS)
+    assert ev.run_all(specs, models, tmp_path, workers=1, progress=False) == 0
+    (resumed,) = [row for row in raw_rows(tmp_path / "runs.csv") if key(row) == key(missing)]
+    assert without_timing([resumed]) == without_timing([missing])
+
+
+# ------------------------------------------------------------------------------------------- resuming
+def test_an_interrupted_evaluation_resumes_where_it_stopped(tmp_path):
+    out = tmp_path / "out"
+    argv = ["--methods", "random", "--nodes", "30", "--agents", "2", "--targets", "2", "--budget", "10", "--fig3-runs",
+            "0", "--default-setting", "30", "2", "--out", str(out), "--workers", "1", "--no-progress"]  # fmt: skip
+    runs = out / "runs.csv"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "compass_sb3.evaluation", *argv, "--runs", "1000"],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not (runs.is_file() and runs.read_text().count("\n") >= 4):  # the header and three runs
+            assert process.poll() is None, "the evaluation ended before it was interrupted"
+            assert time.monotonic() < deadline, "no runs written within 60 s"
+            time.sleep(0.02)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)  # the evaluation and its worker processes, mid-run
+        process.wait()
+    done = ev.read_results(runs)
+    n_done = len(done)
+    assert n_done >= 3 and [row["run"] for row in done] == list(range(n_done))
+    # A line torn by a crash mid-write (and ended by a later write): it stays in the file and counts as no run.
+    last = runs.read_text().splitlines()[-1]
+    with runs.open("a", newline="") as stream:
+        stream.write(last[: len(last) // 2] + "\r\n")
+    before = runs.read_bytes()
+
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        ev.main([*argv, "--runs", str(n_done + 2)])
+    assert f"{n_done} of {n_done + 2} runs already in {runs}; running 2" in printed.getvalue()
+    assert runs.read_bytes().startswith(before)  # finished runs are neither rerun nor rewritten
+    rows = ev.read_results(runs)
+    assert sorted(row["run"] for row in rows) == list(range(n_done + 2))  # each key once, none lost
+    assert len(raw_rows(runs)) == n_done + 2 + 1  # the torn line is still there, skipped
+
+
+def test_a_line_cut_short_is_ignored(reference, tmp_path):
+    out, _ = reference
+    text = (out / "runs.csv").read_text()
+    lines = text.splitlines()
+    runs = tmp_path / "runs.csv"
+    runs.write_text(text + lines[3][:60] + "\r\n")  # a crash in the middle of a line, at the metrics
+    rows = ev.read_results(runs)
+    assert len(rows) == N_RUNS and len({key(row) for row in rows}) == N_RUNS
+    runs.write_text(lines[0] + "\r\n")
+    assert ev.read_results(runs) == []
+    assert ev.read_results(tmp_path / "nothing.csv") == []
+
+
+def _small_plan(out: Path) -> list[ev.RunSpec]:
+    args = ev.build_parser().parse_args(["--methods", "random", *SMALL, "--runs", "3", "--out", str(out)])
+    return ev.plan_runs(args, ["random"])
+
+
+def test_resuming_after_a_crash_mid_write_keeps_every_run(tmp_path):
+    specs = _small_plan(tmp_path)
+    rows = [ev.evaluate_run(spec, None) for spec in specs[:2]]
+    for row in rows[:1]:
+        ev.append_row(tmp_path / "runs.csv", row, ev.RESULT_COLUMNS)
+    full = io.StringIO()
+    csv.DictWriter(full, fieldnames=ev.RESULT_COLUMNS).writerow({c: rows[1][c] for c in ev.RESULT_COLUMNS})
+    with (tmp_path / "runs.csv").open("a", newline="") as stream:
+        stream.write(full.getvalue()[:50])  # killed while writing run 1
+    assert ev.run_all(specs, {}, tmp_path, workers=1, progress=False) == 0
+    results = ev.read_results(tmp_path / "runs.csv")
+    assert sorted(row["run"] for row in results) == [0, 1, 2]
+
+
+def test_a_line_cut_in_its_last_field_is_ignored(reference, tmp_path):
+    out, _ = reference
+    header, first, second = (out / "runs.csv").read_text().splitlines()[:3]
+    runs = tmp_path / "runs.csv"
+    runs.write_text(f"{header}\r\n{first}\r\n{second[:-20]}")  # killed near the end of the last line
+    assert [key(row) for row in ev.read_results(runs)] == [key(raw_rows(out / "runs.csv")[0])]
+
+
+# ---------------------------------------------------------------------------------------- failed runs
+def test_a_failed_run_does_not_lose_the_others(tmp_path):
+    good = [ev.RunSpec("random", 30, 2, 2, 10, 0, 7), ev.RunSpec("coverage", 30, 2, 2, 10, 0, 7)]
+    bad = [
+        ev.RunSpec("auction", 30, 40, 2, 10, 0, 7),  # more agents than nodes: the env refuses it (check_plan skipped)
+        ev.RunSpec("compass", 30, 2, 2, 10, 0, 7),  # its model file does not exist
+    ]
+    specs = [good[0], bad[0], bad[1], good[1]]
+    models = {"compass": str(tmp_path / "missing.zip")}
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert ev.run_all(specs, models, tmp_path, workers=1, progress=False) == 2
+    assert sorted(key(row) for row in raw_rows(tmp_path / "runs.csv")) == sorted(map(key, map(vars, good)))
+    errors = raw_rows(tmp_path / "errors.csv")
+    assert sorted(key(row) for row in errors) == sorted(map(key, map(vars, bad)))
+    by_method = {row["method"]: row["error"] for row in errors}
+    assert "n_agents" in by_method["auction"]
+    assert "FileNotFoundError" in by_method["compass"]  # (repr only: the path is not named)
+    # A rerun retries only the failed runs.
+    with contextlib.redirect_stdout(printed):
+        assert ev.run_all(specs, models, tmp_path, workers=1, progress=False) == 2
+    assert "2 of 4 runs already" in printed.getvalue() and "running 2" in printed.getvalue()
+    assert len(raw_rows(tmp_path / "runs.csv")) == 2 and len(raw_rows(tmp_path / "errors.csv")) == 4
+
+
+# ------------------------------------------------------------------------------------------- bad input
+@pytest.fixture(scope="module")
+def bad_models(tmp_path_factory) -> dict[str, str]:
+    folder = tmp_path_factory.mktemp("bad_models")
+    mlp = CompassPPO("MultiInputPolicy", make_vec_env(1, TRAIN_ENV, seed=0), n_steps=5, batch_size=10, seed=0)
+    mlp.save(folder / "mlp.zip")
+    (folder / "corrupt.zip").write_text("not a model")
+    return {"mlp": str(folder / "mlp.zip"), "corrupt": str(folder / "corrupt.zip"), "missing": str(folder / "no.zip")}
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--methods", "random", "nosuch"], "unknown method.*nosuch"),
+        (["--models", "random=x.zip"], "'random' is not a learned method"),
+        (["--models", "compass"], "METHOD=PATH.*'compass'"),
+        (["--methods", "compass", "random", "--models", "compass={missing}"], "--models compass: no such file"),
+        (["--methods", "compass", "--models", "compass={compass}", "--targets", "3"],
+         "trained with 2 targets.*\\[3\\]"),
+        (["--methods", "compass", "--models", "compass={mlp}"], "MultiInputActorCriticPolicy, not a CompassPolicy"),
+        (["--methods", "compass", "--models", "compass={corrupt}"], "zip"),
+        (["--methods", "random", "--agents", "2", "40"], "n_agents must be .* got 40"),
+        (["--methods", "random", "--budget", "0"], "budget must be"),
+        (["--methods", "random", "--default-setting", "50", "2"], "--default-setting \\[50, 2\\] is not in"),
+        (["--methods", "compass"], "no method to evaluate"),
+        (["--methods", "random", "--workers", "0"], "--workers"),
+    ],
+    ids=["unknown-method", "models-not-learned", "models-no-equals", "models-missing-file", "models-other-targets",
+         "models-not-compass", "models-corrupt", "agents-over-nodes", "budget-zero", "default-setting-off-grid",
+         "nothing-to-run", "workers-zero"],
+)  # fmt: skip
+def test_bad_input_fails_before_any_run(extra, message, models, bad_models, tmp_path):
+    paths = {**models, **bad_models}
+    argv = [*SMALL, "--out", str(tmp_path / "out"), "--workers", "1", "--no-progress"]
+    argv += [part.format(**paths) for part in extra]
+    with pytest.raises(SystemExit) as failure:
+        with contextlib.redirect_stdout(io.StringIO()):
+            ev.main(argv)
+    text = str(failure.value.code)
+    assert text.startswith("compass eval: error: ")
+    assert re.search(message, text), text
+    assert not (tmp_path / "out" / "runs.csv").exists()
+
+
+# ---------------------------------------------------------------------------------------------- tables
+def cells_of(line: str) -> list[str]:
+    return [cell.strip() for cell in line.strip().strip("|").split("|")]
+
+
+def number(cell: str) -> str:
+    return cell.strip("*").split(" ± ")[0]
+
+
+def means(rows: list[dict[str, str]], column: str, **where) -> dict[str, float]:
+    """Mean of ``column`` per method over the rows matching ``where`` (the tables' runs: run < 2)."""
+    chosen = [r for r in rows if int(r["run"]) < 2 and all(r[k] == str(v) for k, v in where.items())]
+    return {m: float(np.mean([float(r[column]) for r in chosen if r["method"] == m])) for m in METHODS}
+
+
+TABLE1_ROWS = [("Avg Unc ↓", "avg_unc", min), ("Avg JSD ↓", "jsd", min), ("Min Visits ↑", "min_visits", max),
+               ("Avg Visits ↑", "avg_visits", max)]  # fmt: skip
+
+
+def test_table1_has_the_papers_layout_and_bolds_the_best_method(reference):
+    out, _ = reference
+    lines = (out / "table1.md").read_text().splitlines()
+    header = cells_of(lines[0])
+    columns = [(m, a) for m in METHODS for a in (1, 2)]
+    assert header == ["Metric", "K"] + [f"{LABEL[m]} M={a}" for m, a in columns]
+    assert lines[1] == "|---|---|" + "---:|" * len(columns)
+    expected = [(label, column, best, k) for label, column, best in TABLE1_ROWS for k in (30, 40)]
+    expected.append(("Inference Time (ms) ↓", "inference_ms", min, 30))  # at the default K only
+    assert len(lines) == 2 + len(expected)
+    rows = raw_rows(out / "runs.csv")
+    for line, (label, column, best, k) in zip(lines[2:], expected, strict=True):
+        cells = cells_of(line)
+        assert cells[:2] == [label, str(k)]
+        values = dict(zip(columns, cells[2:], strict=True))
+        digits = 1 if "visits" in column else 2
+        for a in (1, 2):
+            group = means(rows, column, n_nodes=k, n_agents=a)
+            bold = [m for m in METHODS if values[(m, a)].startswith("**")]
+            assert len(bold) == 1, (label, k, a, values)
+            assert group[bold[0]] == best(group.values()), (label, k, a, group, bold)
+            for m in METHODS:
+                assert number(values[(m, a)]) == f"{group[m]:.{digits}f}", (label, k, m, a)
+
+
+def test_std_adds_the_spread_to_every_cell_without_rerunning(reference, models, tmp_path):
+    out, _ = reference
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    printed = evaluate(copy, "--std", models=models)
+    assert f"{N_RUNS} of {N_RUNS} runs already" in printed and "running 0" in printed
+    for name in ("table1.md", "table2.md"):
+        plain = (out / name).read_text().splitlines()[2:]
+        spread = (copy / name).read_text().splitlines()[2:]
+        for line, line_std in zip(plain, spread, strict=True):
+            assert all(" ± " in cell for cell in cells_of(line_std)[2 if name == "table1.md" else 1 :])
+            assert [number(c) for c in cells_of(line_std)] == [number(c) for c in cells_of(line)]
+    row = raw_rows(out / "runs.csv")
+    unc = [float(r["avg_unc"]) for r in row if (r["method"], r["n_nodes"], r["n_agents"]) == ("random", "30", "1")]
+    assert (
+        cells_of((copy / "table1.md").read_text().splitlines()[2])[2 + 8].strip("*").endswith(f" ± {np.std(unc):.2f}")
+    )
+
+
+def test_table2_lists_the_full_model_and_the_ablations_present(reference):
+    out, _ = reference
+    lines = (out / "table2.md").read_text().splitlines()
+    assert cells_of(lines[0]) == ["Variant", "Uncertainty", "RMSE", "Visits"]
+    assert lines[1] == "|---|---:|---:|---:|"
+    assert [cells_of(line)[0] for line in lines[2:]] == ["Full COMPASS", "No PresenceInfo"]
+    rows = raw_rows(out / "runs.csv")
+    table = {cells_of(line)[0]: cells_of(line)[1:] for line in lines[2:]}
+    for i, (column, best, digits) in enumerate([("avg_unc", min, 2), ("rmse", min, 2), ("avg_visits", max, 1)]):
+        group = {
+            m: v for m, v in means(rows, column, n_nodes=30, n_agents=2).items() if m in ("compass", "no_presence")
+        }
+        shown = {"compass": table["Full COMPASS"][i], "no_presence": table["No PresenceInfo"][i]}
+        bold = [m for m, cell in shown.items() if cell.startswith("**")]
+        assert len(bold) == 1 and group[bold[0]] == best(group.values())
+        assert all(number(shown[m]) == f"{group[m]:.{digits}f}" for m in shown)
+
+
+# --------------------------------------------------------------------------------------------- figures
+@pytest.mark.parametrize("name", ["fig3_uncertainty.png", "fig1_episode.png"])
+def test_figures_are_real_pictures(reference, name):
+    out, _ = reference
+    with Image.open(out / name) as image:
+        assert image.format == "PNG"
+        width, height = image.size
+        pixels = np.asarray(image.convert("RGB"))
+    assert width > 100 and height > 100
+    assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 10  # not a blank canvas
+    assert not list(out.glob(".*tmp*"))  # written atomically: no temporary files left

@@ -186,7 +186,10 @@ class CompassPPO(PPO):
             tmp.unlink(missing_ok=True)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "team_episodes"]
+        # The last observations of 48 agents are megabytes of node tensors; SB3 resets the env when they are
+        # missing, so a model file without them is ten times smaller and continues training all the same.
+        return [*super()._excluded_save_params(), "team_episodes", "_last_obs", "_last_original_obs",
+                "_last_episode_starts"]  # fmt: skip
 
     # ----------------------------------------------------------------------------------------- curriculum
     @property

@@ -29,6 +29,9 @@ Observations = dict[str, dict[str, np.ndarray]]
 # Bids decay with path distance on this scale (about two edges at K = 200): a near, fairly uncertain target beats
 # a far, very uncertain one.
 AUCTION_DISTANCE_SCALE = 0.25
+MIN_EDGE_LENGTH = 1e-9
+# Tells the random baseline's generator apart from the env's when both get the same seed.
+RANDOM_POLICY_STREAM = 1
 # 2-opt passes over the coverage tour (each pass is O(K^2) vectorised; the tour barely improves after a few).
 TWO_OPT_PASSES = 8
 
@@ -50,7 +53,8 @@ class ObservedGraph:
         mask = neighbors != own  # padding repeats the node itself (no self-loops in the graph)
         rows = np.repeat(np.arange(len(positions)), mask.sum(1))
         cols = neighbors[mask]
-        lengths = np.maximum(np.linalg.norm(positions[rows] - positions[cols], axis=1), 1e-9)
+        # Coordinates arrive in float16; two nodes that round to one point still get an edge of positive length.
+        lengths = np.maximum(np.linalg.norm(positions[rows] - positions[cols], axis=1), MIN_EDGE_LENGTH)
         weights = csr_matrix((lengths, (rows, cols)), shape=(len(positions), len(positions)))
         return cls(positions, neighbors, mask, shortest_path(weights, method="D", directed=False))
 
@@ -73,14 +77,22 @@ class TeamPolicy:
 
 
 class RandomPolicy(TeamPolicy):
-    """A uniform valid neighbour for every agent, every step."""
+    """A uniform valid neighbour for every agent, every step.
+
+    Its generator is a stream of ``seed`` of its own (``SeedSequence([seed, RANDOM_POLICY_STREAM])``), so that an
+    episode seeded with the same number as the env does not reuse the numbers that drew the graph.
+    """
 
     def __init__(self, seed: int | None = None) -> None:
-        self.rng = np.random.default_rng(seed)
+        self.rng = self._generator(seed)
+
+    @staticmethod
+    def _generator(seed: int | None) -> np.random.Generator:
+        return np.random.default_rng(None if seed is None else [seed, RANDOM_POLICY_STREAM])
 
     def reset(self, observations: Observations, seed: int | None = None) -> None:
         if seed is not None:
-            self.rng = np.random.default_rng(seed)
+            self.rng = self._generator(seed)
 
     def act(self, observations: Observations) -> dict[str, int]:
         return {agent: int(self.rng.choice(np.flatnonzero(obs["action_mask"]))) for agent, obs in observations.items()}

@@ -14,6 +14,8 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 REWARD_TERMS = ("info_gain", "coverage_penalty", "path_penalty")
+# R = alpha_info * IG - alpha_cov * CP - alpha_path * PP.
+REWARD_SIGNS = np.array([1.0, -1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -24,7 +26,7 @@ class LinearCurriculum:
     slope: tuple[float, float, float] = (-1.5, 0.3, 0.05)
 
     def weights(self, rho: float) -> tuple[float, float, float]:
-        """(alpha_info, alpha_cov, alpha_path) at progress ``rho``, clipped to [0, 1]."""
+        """(alpha_info, alpha_cov, alpha_path) at progress ``rho`` (rho is clipped to [0, 1])."""
         rho = min(max(rho, 0.0), 1.0)
         return tuple(a + b * rho for a, b in zip(self.start, self.slope, strict=True))  # type: ignore[return-value]
 
@@ -64,7 +66,7 @@ class TeamRewardWrapper(VecEnvWrapper):
         observations, _, dones, infos = self.venv.step_wait()
         firsts = range(0, self.num_envs, self.agents_per_env)
         terms = np.array([[infos[i][name] for name in REWARD_TERMS] for i in firsts])
-        team_rewards = terms @ (self.weights * np.array([1.0, -1.0, -1.0]))
+        team_rewards = terms @ (self.weights * REWARD_SIGNS)
         self._returns += team_rewards
         self._terms += terms
         self._lengths += 1

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         run(args)
-    except ConfigError as error:
+    except ValueError as error:  # ConfigError, and the bad values the env refuses
         raise SystemExit(f"compass enjoy: error: {error}") from None
 
 

@@ -19,6 +19,7 @@ import argparse
 import concurrent.futures
 import csv
 import functools
+import json
 import multiprocessing
 import os
 import time
@@ -27,6 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from compass_sb3.zoo import parse_override
 
 LEARNED_METHODS = ("compass", "stamp_star", "no_presence", "no_spatial_attention", "no_temporal_attention")
 HEURISTIC_METHODS = ("auction", "coverage", "random")
@@ -69,7 +72,7 @@ EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One evaluation episode."""
+    """One evaluation episode (``extra_env_kwargs``: the env keywords of ``--env-kwargs``, the same for all)."""
 
     method: str
     n_nodes: int
@@ -78,12 +81,14 @@ class RunSpec:
     budget: int
     run: int
     seed: int
+    extra_env_kwargs: tuple[tuple[str, Any], ...] = ()
 
     def key(self) -> tuple:
         return (self.method, self.n_nodes, self.n_agents, self.n_targets, self.budget, self.run)
 
-    def env_kwargs(self) -> dict[str, int]:
-        return dict(n_nodes=self.n_nodes, n_agents=self.n_agents, n_targets=self.n_targets, budget=self.budget)
+    def env_kwargs(self) -> dict[str, Any]:
+        size = dict(n_nodes=self.n_nodes, n_agents=self.n_agents, n_targets=self.n_targets, budget=self.budget)
+        return {**dict(self.extra_env_kwargs), **size}
 
 
 @functools.cache
@@ -137,13 +142,21 @@ def evaluate_run(spec: RunSpec, model_path: str | None) -> dict[str, Any]:
         team_return += rewards["agent_0"]
         uncertainty.append(infos["agent_0"]["metrics"]["avg_unc"])
     metrics = infos["agent_0"]["episode_metrics"]
+    env.close()
     return {
-        **asdict(spec),
+        **spec_fields(spec),
         **{name: metrics[name] for name in EPISODE_METRICS},
         "team_return": team_return,
         "inference_ms": 1e3 * float(np.mean(decision_seconds)),
         "unc_over_time": " ".join(f"{u:.5f}" for u in uncertainty),
     }
+
+
+def spec_fields(spec: RunSpec) -> dict[str, Any]:
+    """The columns a run spec fills in ``runs.csv`` and ``errors.csv`` (the shared env keywords are not one)."""
+    fields = asdict(spec)
+    del fields["extra_env_kwargs"]
+    return fields
 
 
 # ------------------------------------------------------------------------------------------- results file
@@ -225,8 +238,9 @@ def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpe
     unused = sorted(set(models) - set(methods))
     if unused:
         raise ValueError(f"--models names {unused}, which --methods does not include")
-    for spec in {s.env_kwargs().__repr__(): s for s in settings}.values():
-        persistent_monitoring_v0.parallel_env(**spec.env_kwargs())  # raises ValueError naming the keyword
+    envs = {repr(s.env_kwargs()): persistent_monitoring_v0.parallel_env(**s.env_kwargs()) for s in settings}
+    # (building each setting's env raised ValueError naming any impossible keyword)
+    n_slots = {env.history // env.pool_stride for env in envs.values()}
     runnable = []
     for method in methods:
         if method in HEURISTIC_METHODS:
@@ -244,6 +258,11 @@ def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpe
         switches = {name: getattr(model.policy, name) for name in METHOD_SWITCHES[method]}
         if switches != METHOD_SWITCHES[method]:
             raise ValueError(f"--models {method}: {path} is a policy with {switches}, not {METHOD_SWITCHES[method]}")
+        if {model.policy.layout.n_slots} != n_slots:
+            raise ValueError(
+                f"--models {method}: {path} reads {model.policy.layout.n_slots} history slots, the envs give "
+                f"{sorted(n_slots)} (set history/pool_stride with --env-kwargs as in training)"
+            )
         trained_targets = model.policy.layout.n_targets
         wrong = sorted({s.n_targets for s in settings if s.n_targets != trained_targets})
         if wrong:
@@ -256,15 +275,27 @@ def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpe
 
 
 # ------------------------------------------------------------------------------------------------- run
+def shared_env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The env keywords of ``--env-kwargs``; the grid's own keywords are refused there."""
+    env_kwargs = parse_override(args.env_kwargs, "--env-kwargs")
+    reserved = sorted(set(env_kwargs) & {"n_nodes", "n_agents", "n_targets", "budget", "track_metrics", "render_mode"})
+    if reserved:
+        raise ValueError(f"--env-kwargs: {reserved} are set by the evaluation (--nodes, --agents, --targets, --budget)")
+    return env_kwargs
+
+
 def plan_runs(args: argparse.Namespace, methods: list[str]) -> list[RunSpec]:
     default = (args.default_setting[0], args.default_setting[1])
+    extra = tuple(sorted(shared_env_kwargs(args).items()))
     specs = []
     for n_nodes in args.nodes:
         for n_agents in args.agents:
             n_runs = max(args.runs, args.fig3_runs) if (n_nodes, n_agents) == default else args.runs
             for run in range(n_runs):
                 for method in methods:
-                    specs.append(RunSpec(method, n_nodes, n_agents, args.targets, args.budget, run, args.seed + run))
+                    specs.append(
+                        RunSpec(method, n_nodes, n_agents, args.targets, args.budget, run, args.seed + run, extra)
+                    )
     return specs
 
 
@@ -289,7 +320,8 @@ def run_all(specs: list[RunSpec], models: dict[str, str], out: Path, workers: in
             except Exception as error:  # one broken run must not lose the others
                 failures += 1
                 message = f"{type(error).__name__}: {error}"
-                append_row(out / "errors.csv", {**asdict(spec), "error": message}, (*asdict(spec), "error"))
+                fields = spec_fields(spec)
+                append_row(out / "errors.csv", {**fields, "error": message}, (*fields, "error"))
     return failures
 
 
@@ -381,10 +413,13 @@ def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agen
 
 def figure1(method: str, model_path: str | None, spec: RunSpec, path: Path) -> None:
     """One episode of ``method``: trajectories over the uncertainty map at the end (the paper's Fig. 1, left)."""
+    import torch
+
     from compass_sb3.envs import persistent_monitoring_v0
     from compass_sb3.envs.rendering import draw
 
     policy = make_team_policy(method, model_path)
+    torch.manual_seed(spec.seed)  # the same picture every time
     env = persistent_monitoring_v0.parallel_env(**spec.env_kwargs(), render_mode="rgb_array")
     observations, _ = env.reset(seed=spec.seed)
     policy.reset(observations, seed=spec.seed)
@@ -398,6 +433,7 @@ def figure1(method: str, model_path: str | None, spec: RunSpec, path: Path) -> N
     scene = env.scene()
     scene.title = f"{LABELS[method]}: {scene.title}"
     draw(scene, fig)
+    env.close()
     _save_figure(fig, path)
 
 
@@ -413,6 +449,17 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def check_same_env_kwargs(out: Path, env_kwargs: dict[str, Any]) -> None:
+    """Record the folder's ``--env-kwargs`` on first use; a later run with others would mix envs in one table."""
+    path = out / "env_kwargs.json"
+    if path.is_file():
+        recorded = json.loads(path.read_text())
+        if recorded != env_kwargs:
+            raise ValueError(f"{out} holds runs with --env-kwargs {recorded}, not {env_kwargs}; use another --out")
+        return
+    _write_text(path, json.dumps(env_kwargs, sort_keys=True))
+
+
 def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str, str]) -> None:
     rows = [row for row in read_results(args.out / "runs.csv") if row["method"] in methods]
     default_nodes, default_agents = args.default_setting
@@ -422,8 +469,9 @@ def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str
     _write_text(args.out / "table2.md", table2(rows, default_nodes, default_agents, args.runs, args.std))
     figure3(rows, methods, default_nodes, default_agents, args.out / "fig3_uncertainty.png")
     shown = next((m for m in ("compass", *methods) if m in methods), methods[0])
-    figure1(shown, models.get(shown), RunSpec(shown, default_nodes, default_agents, args.targets, args.budget, 0,
-                                              args.seed), args.out / "fig1_episode.png")  # fmt: skip
+    extra = tuple(sorted(shared_env_kwargs(args).items()))
+    spec = RunSpec(shown, default_nodes, default_agents, args.targets, args.budget, 0, args.seed, extra)
+    figure1(shown, models.get(shown), spec, args.out / "fig1_episode.png")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -440,6 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fig3-runs", type=int, default=20, help="runs at the default setting (Fig. 3)")
     parser.add_argument("--default-setting", nargs=2, type=int, default=[200, 3], metavar=("K", "M"),
                         help="the setting of Table II and the figures")  # fmt: skip
+    parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE",
+                        help="other env keywords for every setting, as in training (e.g. k_neighbors:6)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=100_000, help="seed of run 0 (run r uses seed + r)")
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
@@ -451,6 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
+        shared_env_kwargs(args)
         models = parse_models(args.models)
         for name in ("runs", "workers"):
             if getattr(args, name) < 1:
@@ -464,6 +515,10 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as error:
         raise SystemExit(f"compass eval: error: {error}") from None
     args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        check_same_env_kwargs(args.out, shared_env_kwargs(args))
+    except ValueError as error:
+        raise SystemExit(f"compass eval: error: {error}") from None
     failures = run_all(plan_runs(args, methods), models, args.out, args.workers, not args.no_progress)
     write_reports(args, methods, models)
     print(f"results in {args.out}/: runs.csv, table1.md, table2.md, fig3_uncertainty.png, fig1_episode.png")

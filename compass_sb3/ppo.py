@@ -33,6 +33,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapp
 
 from compass_sb3.buffers import TeamDictRolloutBuffer
 from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWrapper
+from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.policies import CompassPolicy, ObservationLayout
 
 METRIC_KEYS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
@@ -100,18 +101,22 @@ class CompassPPO(PPO):
         max_grad_norm: float = 0.5,
         curriculum: bool = True,
         curriculum_steps: int = 1_800_000,
-        reward_weights: tuple[float, float, float] = (1.5, 0.4, 0.1),
+        reward_weights: tuple[float, float, float] = PAPER_FINAL_REWARD_WEIGHTS,
         torch_threads: int | None = 1,
         rollout_buffer_class: type[RolloutBuffer] | None = TeamDictRolloutBuffer,
         rollout_buffer_kwargs: dict[str, Any] | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        if not 0 < lr_decay <= 1:
-            raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}")
-        if not isinstance(curriculum_steps, int) or curriculum_steps < 1:
+        if not isinstance(lr_decay, (int, float)) or isinstance(lr_decay, bool) or not 0 < lr_decay <= 1:
+            raise ValueError(f"lr_decay must be a number in (0, 1], got {lr_decay!r}")
+        if not isinstance(curriculum, bool):
+            raise ValueError(f"curriculum must be True or False, got {curriculum!r}")
+        if not isinstance(curriculum_steps, int) or isinstance(curriculum_steps, bool) or curriculum_steps < 1:
             raise ValueError(f"curriculum_steps must be an integer >= 1, got {curriculum_steps!r}")
-        if len(reward_weights) != 3 or any(w < 0 for w in reward_weights):
+        weights_ok = isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
+        if not weights_ok or not all(isinstance(w, (int, float)) and not isinstance(w, bool) and w >= 0
+                                     for w in reward_weights):  # fmt: skip
             raise ValueError(f"reward_weights must be three numbers >= 0, got {reward_weights!r}")
         if torch_threads is not None and (not isinstance(torch_threads, int) or torch_threads < 1):
             raise ValueError(f"torch_threads must be None or an integer >= 1, got {torch_threads!r}")
@@ -121,12 +126,11 @@ class CompassPPO(PPO):
         self.reward_weights = tuple(reward_weights)
         self.torch_threads = torch_threads
         self.schedule = LinearCurriculum()
-        if torch_threads is not None:
-            torch.set_num_threads(torch_threads)
         self.team_size = 1
         if env is not None:
             env = self._wrap_team_env(env)
-            if batch_size % self.team_size:
+            # On load (_init_setup_model False) the saved batch size replaces this default afterwards.
+            if _init_setup_model and batch_size % self.team_size:
                 raise ValueError(f"batch_size ({batch_size}) must be a multiple of M = {self.team_size}")
         if rollout_buffer_class is TeamDictRolloutBuffer:
             rollout_buffer_kwargs = {"team_size": self.team_size, **(rollout_buffer_kwargs or {})}
@@ -149,6 +153,12 @@ class CompassPPO(PPO):
             **kwargs,
         )
         self.team_episodes: deque[dict[str, float]] = deque(maxlen=STATS_WINDOW)
+
+    def _setup_model(self) -> None:
+        # Here rather than in __init__, so that a loaded model applies its own saved setting.
+        if self.torch_threads is not None:
+            torch.set_num_threads(self.torch_threads)
+        super()._setup_model()
 
     def _setup_lr_schedule(self) -> None:
         """A number ``learning_rate`` decays exponentially by ``lr_decay`` (also when set on ``load``)."""

@@ -27,12 +27,16 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.logger import HParam, Image
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
-from compass_sb3.curriculum import LinearCurriculum, TeamRewardWrapper
+from compass_sb3.curriculum import TeamRewardWrapper
+from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.registration import env_constructor
 from compass_sb3.vec_env import make_vec_env
 from compass_sb3.zoo import ConfigError, Hyperparameters, algorithm, load_hyperparameters, parse_override
 
 # The packaged copy of zoo_configs/compass.yml (envs/, policies/ and zoo_configs/ install inside compass_sb3).
+# Evaluation episodes and the belief picture use seeds this far from the training seed (whose copies use seed + e).
+EVAL_SEED_OFFSET = 10_000
+IMAGE_SEED_OFFSET = 20_000
 DEFAULT_CONFIG = Path(str(importlib.resources.files("compass_sb3.zoo_configs") / "compass.yml"))
 
 
@@ -109,7 +113,7 @@ def build_vec_env(config: Hyperparameters, n_envs: int, seed: int | None, num_cp
 def build_eval_env(config: Hyperparameters, seed: int) -> TeamRewardWrapper:
     """One env copy (so ``num_envs`` = M), wrapped as the training env is, with the env's own fixed weights."""
     monitored = VecMonitor(build_vec_env(config, 1, seed))
-    return TeamRewardWrapper(monitored, monitored.num_envs, LinearCurriculum().weights(1.0))
+    return TeamRewardWrapper(monitored, monitored.num_envs, PAPER_FINAL_REWARD_WEIGHTS)
 
 
 class AtomicCheckpointCallback(CheckpointCallback):
@@ -131,7 +135,7 @@ class BeliefImageCallback(BaseCallback):
         env = self.env_fn()
         observations, _ = env.reset(seed=self.seed)
         while env.agents:
-            observations, *_ = env.step(self.model.act(observations))
+            observations, *_ = env.step(self.model.act(observations, deterministic=False))
         self.logger.record("eval/belief_map", Image(env.render(), "HWC"), exclude=("stdout", "log", "json", "csv"))
         env.close()
         return True
@@ -161,7 +165,7 @@ def make_callbacks(args: argparse.Namespace, config: Hyperparameters, save_path:
     if args.save_freq > 0:
         callbacks.append(AtomicCheckpointCallback(args.save_freq, save_path, num_envs))
     if args.eval_freq > 0:
-        eval_env = build_eval_env(config, seed + 10_000)
+        eval_env = build_eval_env(config, seed + EVAL_SEED_OFFSET)
         callbacks.append(
             EvalCallback(
                 eval_env,
@@ -170,7 +174,7 @@ def make_callbacks(args: argparse.Namespace, config: Hyperparameters, save_path:
                 best_model_save_path=str(save_path),
                 log_path=str(save_path),
                 deterministic=False,
-                callback_after_eval=BeliefImageCallback(config.env_id, config.env_kwargs, seed + 20_000),
+                callback_after_eval=BeliefImageCallback(config.env_id, config.env_kwargs, seed + IMAGE_SEED_OFFSET),
                 verbose=args.verbose,
             )
         )

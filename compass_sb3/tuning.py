@@ -69,7 +69,7 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
     """Run the study; returns the folder with ``best_hyperparameters.yml``."""
     import optuna
 
-    from compass_sb3.train import build_eval_env, build_vec_env, next_experiment_folder, write_yaml
+    from compass_sb3.train import EVAL_SEED_OFFSET, build_eval_env, build_vec_env, next_experiment_folder, write_yaml
 
     algo = algorithm(args.algo)
     save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
@@ -89,7 +89,7 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
         trial_config = parse_block(block, config.env_id, algo, f"trial {trial.number}")
         trial.set_user_attr("block", {k: v for k, v in block.items() if k != "n_timesteps"})
         model = algo(trial_config.policy, vec_env, seed=seed + trial.number, verbose=0, **trial_config.algo_kwargs)
-        eval_env = build_eval_env(config, seed + 10_000)
+        eval_env = build_eval_env(config, seed + EVAL_SEED_OFFSET)
         eval_freq = max(n_timesteps // args.n_evaluations // vec_env.num_envs, 1)
         callback = TrialEvalCallback(eval_env, trial, args.eval_episodes * eval_env.num_envs, eval_freq)
         try:

@@ -86,7 +86,7 @@ class CompassVecEnv(VecEnv):
     def __init__(self, env_fns: Sequence[ParallelEnvFactory], num_cpus: int = 0) -> None:
         if len(env_fns) < 1:
             raise ValueError(f"env_fns must hold at least one constructor, got {len(env_fns)}")
-        if not isinstance(num_cpus, int) or num_cpus < 0:
+        if not isinstance(num_cpus, int) or isinstance(num_cpus, bool) or num_cpus < 0:
             raise ValueError(f"num_cpus must be an integer >= 0, got {num_cpus!r}")
         probe = env_fns[0]()
         self.n_env_copies = len(env_fns)
@@ -208,7 +208,7 @@ def make_vec_env(
     :param num_cpus: worker processes; 0 steps all copies in this process
     :param env_fn: the ParallelEnv constructor
     """
-    if not isinstance(n_envs, int) or n_envs < 1:
+    if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
         raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
     env_fns = [functools.partial(env_fn, **(env_kwargs or {})) for _ in range(n_envs)]
     vec_env = CompassVecEnv(env_fns, num_cpus=num_cpus)

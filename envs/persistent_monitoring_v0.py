@@ -54,8 +54,9 @@ time_length_scale` are forgotten. GP: Matérn nu = 1.5, length scales (`space_le
 ## Rewards
 One team reward, the same for every agent: `R = w_info * IG - w_cov * CP - w_path * PP` (paper, Section IV-B).
 IG: the reduction of GP variance that this step's observations bring, summed over targets, averaged over nodes.
-CP: for each agent, one minus the mean variance (over targets) at its node before the step's observations, averaged
-over agents (observing where the belief is already certain is redundant). PP: the distance travelled by all agents.
+CP: for each agent, one minus the mean variance (over targets) at its node before the step's observations (observing
+where the belief is already certain is redundant), and 1 for an agent that ends on the node of an earlier agent of
+the same step; averaged over agents. PP: the distance travelled by all agents.
 The three terms are in every step's `info` (`info_gain`, `coverage_penalty`, `path_penalty`); the weights default to
 the paper's end-of-curriculum values (rho = 1: 1.5, 0.4, 0.1), and a training curriculum recombines the terms.
 
@@ -209,7 +210,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                  f"an integer >= 1 that divides history ({history})")  # fmt: skip
         _require("horizon", horizon, _is_real(horizon) and horizon >= 0, "a number >= 0")
         _require("reward_weights", reward_weights,
-                 len(reward_weights) == 3 and all(_is_real(w) and w >= 0 for w in reward_weights),
+                 isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
+                 and all(_is_real(w) and w >= 0 for w in reward_weights),
                  "three numbers >= 0 (w_info, w_cov, w_path)")  # fmt: skip
         _require("detection_position", detection_position, detection_position in DETECTION_POSITIONS,
                  f"one of {DETECTION_POSITIONS}")  # fmt: skip
@@ -218,6 +220,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         _require("time_length_scale", time_length_scale, _is_real(time_length_scale) and time_length_scale > 0,
                  "a number > 0")  # fmt: skip
         _require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
+        _require("track_metrics", track_metrics, isinstance(track_metrics, bool), "True or False")
         _require("render_mode", render_mode, render_mode is None or render_mode in self.metadata["render_modes"],
                  f"None or one of {self.metadata['render_modes']}")  # fmt: skip
         _require("render_target", render_target,
@@ -346,7 +349,13 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._update_features(mean, var)
 
         info_gain = float((var_before - var[:, : self.n_nodes]).sum(0).mean())
-        coverage_penalty = float((1.0 - var_before[:, destinations].mean(0)).mean())
+        # An agent's observation is redundant where the belief is already certain; an agent that ends on the node of
+        # an earlier agent of the same step observes nothing new at all and pays the full penalty.
+        redundancy = 1.0 - var_before[:, destinations].mean(0)
+        _, first = np.unique(destinations, return_index=True)
+        shared = np.ones(self.n_agents, dtype=bool)
+        shared[first] = False
+        coverage_penalty = float(np.where(shared, 1.0, redundancy).mean())
         path_penalty = float(move_lengths.sum())
         w_info, w_cov, w_path = self.reward_weights
         reward = w_info * info_gain - w_cov * coverage_penalty - w_path * path_penalty

@@ -16,6 +16,9 @@ WAYPOINT_MARGIN = 0.1
 # Spline samples per waypoint segment and the arc-length spacing of the lookup table.
 SAMPLES_PER_SEGMENT = 32
 ARC_STEP = 0.002
+# The first batch of waypoints assumes this gap between them; later batches add this many at a time.
+WAYPOINT_GAP = 0.3
+WAYPOINT_BATCH = 8
 
 
 def _catmull_rom(points: np.ndarray) -> np.ndarray:
@@ -51,14 +54,15 @@ class TargetRoutes:
     @staticmethod
     def _route_table(rng: np.random.Generator, length: float) -> np.ndarray:
         """Positions every ``ARC_STEP`` of arc length along a fresh random route of at least ``length``."""
-        # Waypoints are drawn in batches (the mean gap between uniform points in the square is about 0.5).
-        waypoints = rng.uniform(WAYPOINT_MARGIN, 1 - WAYPOINT_MARGIN, (4 + int(length / 0.3), 2))
+        # Waypoints are drawn in batches: enough for the length at a conservative gap (uniform points in the inner
+        # square are about 0.4 apart on average), then more as needed.
+        waypoints = rng.uniform(WAYPOINT_MARGIN, 1 - WAYPOINT_MARGIN, (4 + int(length / WAYPOINT_GAP), 2))
         while True:
             curve = _catmull_rom(waypoints)
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
             if arc[-1] >= length:
                 break
-            waypoints = np.vstack([waypoints, rng.uniform(WAYPOINT_MARGIN, 1 - WAYPOINT_MARGIN, (8, 2))])
+            waypoints = np.vstack([waypoints, rng.uniform(WAYPOINT_MARGIN, 1 - WAYPOINT_MARGIN, (WAYPOINT_BATCH, 2))])
         grid = np.arange(0.0, arc[-1], ARC_STEP)
         table = np.stack([np.interp(grid, arc, curve[:, 0]), np.interp(grid, arc, curve[:, 1])], axis=1)
         return np.clip(table, 0.0, 1.0)
@@ -67,7 +71,7 @@ class TargetRoutes:
         """(N, 2) positions at time ``t``."""
         index = self.speed * t / ARC_STEP
         low = min(int(index), self._table.shape[1] - 2)
-        frac = index - low
+        frac = min(index - low, 1.0)  # never past the table's end
         return (1 - frac) * self._table[:, low] + frac * self._table[:, low + 1]
 
     def velocities(self, t: float) -> np.ndarray:

@@ -103,14 +103,20 @@ class NeighbourMeanPooling(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(d_model) for _ in range(n_layers))
 
     def forward(self, nodes: torch.Tensor, graph_neighbors: torch.Tensor) -> torch.Tensor:
-        """(B, K, d) embeddings and (B, K, A) neighbour indices (padded with the node itself) to (B, K, d)."""
+        """(B, K, d) embeddings and (B, K, A) neighbour indices (padded with the node itself) to (B, K, d).
+
+        Each node averages itself and its real neighbours (padding, which repeats the node's own index, is masked).
+        """
         batch, n_nodes, n_actions = graph_neighbors.shape
         flat_index = graph_neighbors.reshape(batch, n_nodes * n_actions, 1)
+        own = torch.arange(n_nodes, device=graph_neighbors.device)[None, :, None]
+        real = (graph_neighbors != own).unsqueeze(-1).to(nodes.dtype)  # (B, K, A, 1)
+        count = real.sum(2) + 1.0
         for linear, norm in zip(self.layers, self.norms, strict=True):
             gathered = nodes.gather(1, flat_index.expand(-1, -1, nodes.shape[-1]))
             gathered = gathered.reshape(batch, n_nodes, n_actions, -1)
-            # Padding repeats the node itself, which keeps it in its own neighbourhood average.
-            nodes = norm(nodes + torch.relu(linear(gathered.mean(2))))
+            mean = (nodes + (gathered * real).sum(2)) / count
+            nodes = norm(nodes + torch.relu(linear(mean)))
         return nodes
 
 
@@ -160,7 +166,9 @@ class SpatioTemporalEncoder(nn.Module):
         history = self.input_projection(obs["node_history"], coordinates)
         nodes = self.temporal(history, obs["history_mask"]) + self.laplacian(laplacian)
         if self.presence_embedding is not None:
-            present_now = obs["node_history"][:, :, -1, -1].round().long().clamp(0, 1)
+            # An agent stands on a node now exactly where the distance to the nearest agent is 0 (the pooled presence
+            # flag of the history averages the last frames and cannot say).
+            present_now = (nearest_agent[..., 0] == 0).long()
             nodes = nodes + self.presence_embedding(present_now)
         if isinstance(self.spatial, NeighbourMeanPooling):
             nodes = self.spatial(nodes, obs["graph_neighbors"].long())

@@ -321,3 +321,12 @@ def test_random_draws_every_valid_move_uniformly():
     assert counts.sum() == len(draws)  # nothing outside the mask
     expected = len(draws) / len(valid)
     assert np.abs(counts - expected).max() < 5 * np.sqrt(expected)
+
+
+def test_random_baseline_does_not_reuse_the_env_numbers():
+    seed = 123
+    policy = RandomPolicy()
+    env = make_env()
+    observations, _ = env.reset(seed=seed)
+    policy.reset(observations, seed=seed)
+    assert policy.rng.random() != np.random.default_rng(seed).random()

@@ -828,3 +828,28 @@ def test_render_without_mode_returns_none():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert env.render() is None
+
+
+def test_agents_ending_on_one_node_pay_the_full_coverage_penalty():
+    env = make_env(n_nodes=30, k_neighbors=6, n_agents=2)
+    observations, _ = env.reset(seed=3)
+    # Find a step where both agents can move to one common neighbour.
+    for _ in range(50):
+        first, second = (set(env.graph.neighbors[v][env.graph.neighbor_mask[v]]) for v in env.agent_nodes)
+        common = first & second
+        if common:
+            break
+        observations, *_ = env.step(masked_actions(np.random.default_rng(0), observations))
+    assert common, "no step with a common neighbour"
+    target = min(common)
+    actions = {agent: int(np.flatnonzero(env.graph.neighbors[v] == target)[0])
+               for agent, v in zip(env.agents, env.agent_nodes, strict=True)}  # fmt: skip
+    # The variance at the common node before the step's observations, computed as the env does.
+    belief = copy.deepcopy(env._belief)  # (a deepcopy of the env itself rebuilds it: EzPickle)
+    t_new = env.time + max(env.graph.edge_lengths[v, a] for v, a in zip(env.agent_nodes, actions.values(), strict=True))
+    belief.forget_before(t_new - belief.window)
+    _, var_before = belief.predict_at_query_points([t_new])
+    first_redundancy = 1.0 - var_before[:, target].mean()
+    _, _, _, _, infos = env.step(actions)
+    # The first agent pays its redundancy, the second (same node, nothing new) pays 1.
+    assert infos["agent_0"]["coverage_penalty"] == pytest.approx((first_redundancy + 1.0) / 2)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import json
 import os
 import re
 import shutil
@@ -412,3 +413,17 @@ def test_figures_are_real_pictures(reference, name):
     assert width > 100 and height > 100
     assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 10  # not a blank canvas
     assert not list(out.glob(".*tmp*"))  # written atomically: no temporary files left
+
+
+def test_env_kwargs_reach_every_run_and_are_kept_per_folder(tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = [*SMALL, "--methods", "random", "--out", str(out), "--workers", "1", "--no-progress"]
+    ev.main([*argv, "--env-kwargs", "k_neighbors:6", "target_speed:0.3"])
+    assert json.loads((out / "env_kwargs.json").read_text()) == {"k_neighbors": 6, "target_speed": 0.3}
+    (row,) = ev.read_results(out / "runs.csv")
+    spec = ev.RunSpec("random", 30, 2, 2, 10, 0, row["seed"], (("k_neighbors", 6), ("target_speed", 0.3)))
+    assert ev.evaluate_run(spec, None)["team_return"] == pytest.approx(row["team_return"])
+    with pytest.raises(SystemExit, match="holds runs with --env-kwargs"):
+        ev.main([*argv, "--env-kwargs", "k_neighbors:8"])
+    with pytest.raises(SystemExit, match="set by the evaluation"):
+        ev.main([*argv, "--env-kwargs", "n_nodes:50"])

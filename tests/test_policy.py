@@ -157,3 +157,33 @@ def test_bad_sizes_fail_at_construction(vec_env, kwargs, match):
 def test_unknown_keyword_is_named(vec_env):
     with pytest.raises(TypeError, match="d_modle"):
         CompassPolicy(vec_env.observation_space, vec_env.action_space, constant_lr, d_modle=64)
+
+
+def test_presence_embedding_marks_exactly_the_agents_nodes_at_every_step(vec_env):
+    from compass_sb3.envs.graph import LAPLACIAN_ENCODING_DIM as ENV_DIM
+    from compass_sb3.policies.layout import LAPLACIAN_ENCODING_DIM as POLICY_DIM
+
+    assert ENV_DIM == POLICY_DIM  # the policy reads the env's layout without importing the simulator
+    obs = vec_env.reset()
+    for _ in range(4):  # pooled presence is 0.5 on every second step (stride 2); the distance is exact
+        tensors = obs_as_tensor(obs, "cpu")
+        present = (tensors["node_graph"][..., -1] == 0).float()
+        nodes = vec_env.get_attr("agent_nodes")[0]
+        expected = torch.zeros(SMALL["n_nodes"])
+        expected[list(nodes)] = 1.0
+        torch.testing.assert_close(present[0].float(), expected)
+        obs, *_ = vec_env.step(np.array([np.flatnonzero(mask)[0] for mask in obs["action_mask"]]))
+
+
+def test_neighbour_mean_pooling_ignores_padding():
+    from compass_sb3.policies.networks import NeighbourMeanPooling
+
+    torch.manual_seed(0)
+    pooling = NeighbourMeanPooling(d_model=2, n_layers=1)
+    nodes = torch.tensor([[[1.0, 0.0], [2.0, 1.0], [6.0, -1.0]]])
+    # Node 0's neighbours are 1 and 2, then padding (its own index); nodes 1 and 2 have node 0 only.
+    neighbors = torch.tensor([[[1, 2, 0, 0], [0, 1, 1, 1], [0, 2, 2, 2]]])
+    means = torch.stack([nodes[0].mean(0), nodes[0, [0, 1]].mean(0), nodes[0, [0, 2]].mean(0)])[None]
+    with torch.no_grad():
+        expected = pooling.norms[0](nodes + torch.relu(pooling.layers[0](means)))
+        torch.testing.assert_close(pooling(nodes, neighbors), expected)

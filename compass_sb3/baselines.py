@@ -24,6 +24,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
+from compass_sb3.policies.layout import targets_from_node_features
+
 Observations = dict[str, dict[str, np.ndarray]]
 
 # Bids decay with path distance on this scale (about two edges at K = 200): a near, fairly uncertain target beats
@@ -185,7 +187,7 @@ class AuctionPolicy(TeamPolicy):
         """Distinct goal nodes of the agents for this step."""
         first = next(iter(observations.values()))
         newest = first["node_history"][:, -1, :].astype(np.float64)  # (K, 4N + 1)
-        n_targets = (newest.shape[1] - 1) // 4
+        n_targets = targets_from_node_features(newest.shape[1])
         std_now = newest[:, n_targets : 2 * n_targets]
         mean_ahead = newest[:, 2 * n_targets : 3 * n_targets]
         std_ahead = newest[:, 3 * n_targets : 4 * n_targets]
@@ -234,7 +236,7 @@ class AuctionPolicy(TeamPolicy):
                 candidates = np.flatnonzero(obs["action_mask"])
                 hops = obs["neighbors"][candidates]
                 std_now = obs["node_history"][hops, -1, :].astype(np.float64)
-                n_targets = (std_now.shape[1] - 1) // 4
+                n_targets = targets_from_node_features(std_now.shape[1])
                 actions[agent] = int(candidates[np.argmax(std_now[:, n_targets : 2 * n_targets].sum(1))])
             else:
                 actions[agent] = self.graph.next_hop(node, goal)

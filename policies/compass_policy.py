@@ -19,7 +19,7 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from compass_sb3.policies.layout import ObservationLayout
+from compass_sb3.policies.layout import ObservationLayout, agents_from_state, targets_from_node_features
 from compass_sb3.policies.networks import NeighbourAttentionActor, SpatioTemporalEncoder, ValueHead
 
 # Observation keys the encoder reads; equal across the agents of one team decision.
@@ -146,8 +146,7 @@ class CompassPolicy(ActorCriticPolicy):
         M is read off the batch's ``state`` (4N + 2M + 1 wide), so a policy trained with one team size also groups
         the teams of another.
         """
-        n_targets = (obs["node_history"].shape[-1] - 1) // 4
-        m = (obs["state"].shape[-1] - 4 * n_targets - 1) // 2
+        m = agents_from_state(obs["state"].shape[-1], targets_from_node_features(obs["node_history"].shape[-1]))
         batch = obs["node_history"].shape[0]
         if m == 1 or batch % m:
             return 1

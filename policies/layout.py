@@ -22,6 +22,16 @@ REQUIRED_KEYS = (
 )
 
 
+def targets_from_node_features(n_features: int) -> int:
+    """N from the width of a node-history frame, 4N + 1 (mean and std now and ahead per target, presence)."""
+    return (n_features - 1) // 4
+
+
+def agents_from_state(state_size: int, n_targets: int) -> int:
+    """M from the width of the centralized state, 4N + 2M + 1."""
+    return (state_size - 4 * n_targets - 1) // 2
+
+
 @dataclass(frozen=True)
 class ObservationLayout:
     """Sizes of the ``persistent_monitoring_v0`` observation (see its docs).
@@ -60,7 +70,7 @@ class ObservationLayout:
         if len(history) != 3 or (history[2] - 1) % 4 != 0:
             raise ValueError(f"{where}; node_history must be (K, H', 4N + 1), got {history}")
         n_nodes, n_slots, n_features = history
-        n_targets = (n_features - 1) // 4
+        n_targets = targets_from_node_features(n_features)
         n_actions = shapes["action_mask"][0] if len(shapes["action_mask"]) == 1 else -1
         extra_state = shapes["state"][0] - 4 * n_targets - 1 if len(shapes["state"]) == 1 else -1
         expected = {

@@ -40,10 +40,14 @@ class TeamRewardWrapper(VecEnvWrapper):
     :param venv: the per-agent vector env (agents of copy ``e`` at ``e * M .. e * M + M - 1``)
     :param agents_per_env: M
     :param weights: initial (alpha_info, alpha_cov, alpha_path)
+    :param reward_scale: factor on the rewards the learner sees (``team_episode`` reports unscaled returns)
     """
 
-    def __init__(self, venv: VecEnv, agents_per_env: int, weights: tuple[float, float, float]) -> None:
+    def __init__(
+        self, venv: VecEnv, agents_per_env: int, weights: tuple[float, float, float], reward_scale: float = 1.0
+    ) -> None:
         super().__init__(venv)
+        self.reward_scale = reward_scale
         if venv.num_envs % agents_per_env:
             raise ValueError(f"num_envs ({venv.num_envs}) must be a multiple of agents_per_env ({agents_per_env})")
         self.agents_per_env = agents_per_env
@@ -80,5 +84,5 @@ class TeamRewardWrapper(VecEnvWrapper):
                 self._returns[e] = 0.0
                 self._terms[e] = 0.0
                 self._lengths[e] = 0
-        rewards = np.repeat(team_rewards, self.agents_per_env).astype(np.float32)
+        rewards = np.repeat(self.reward_scale * team_rewards, self.agents_per_env).astype(np.float32)
         return observations, rewards, dones, infos

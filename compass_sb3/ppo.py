@@ -78,6 +78,8 @@ class CompassPPO(PPO):
     :param curriculum: apply the paper's reward curriculum (False: fixed ``reward_weights``)
     :param curriculum_steps: agent steps over which rho goes from 0 to 1
     :param reward_weights: fixed (alpha_info, alpha_cov, alpha_path) when ``curriculum`` is False
+    :param reward_scale: factor on the team rewards the learner sees; returns of tens make the value loss swamp
+        the policy gradient under gradient clipping (the logged returns stay unscaled)
     :param torch_threads: torch threads of this process on CPU (None leaves torch's setting)
     :param kwargs: the other keywords of ``stable_baselines3.PPO`` (tensorboard_log, policy_kwargs, seed, ...)
     """
@@ -102,6 +104,7 @@ class CompassPPO(PPO):
         curriculum: bool = True,
         curriculum_steps: int = 1_800_000,
         reward_weights: tuple[float, float, float] = PAPER_FINAL_REWARD_WEIGHTS,
+        reward_scale: float = 0.1,
         torch_threads: int | None = 1,
         rollout_buffer_class: type[RolloutBuffer] | None = TeamDictRolloutBuffer,
         rollout_buffer_kwargs: dict[str, Any] | None = None,
@@ -124,6 +127,9 @@ class CompassPPO(PPO):
         self.curriculum = curriculum
         self.curriculum_steps = curriculum_steps
         self.reward_weights = tuple(reward_weights)
+        if not isinstance(reward_scale, (int, float)) or isinstance(reward_scale, bool) or reward_scale <= 0:
+            raise ValueError(f"reward_scale must be a number > 0, got {reward_scale!r}")
+        self.reward_scale = float(reward_scale)
         self.torch_threads = torch_threads
         self.schedule = LinearCurriculum()
         self.team_size = 1
@@ -173,7 +179,7 @@ class CompassPPO(PPO):
         self.team_size = ObservationLayout.from_space(env.observation_space).n_agents
         if not is_vecenv_wrapped(env, VecMonitor):
             env = VecMonitor(env)
-        return TeamRewardWrapper(env, self.team_size, self._weights_at(0.0))
+        return TeamRewardWrapper(env, self.team_size, self._weights_at(0.0), self.reward_scale)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         if not isinstance(env, TeamRewardWrapper):
@@ -218,6 +224,7 @@ class CompassPPO(PPO):
         self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int
     ) -> bool:
         env.set_weights(self.current_reward_weights())
+        env.reward_scale = self.reward_scale  # (a loaded model's own value, not the constructor default)
         return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
 
     # ---------------------------------------------------------------------------------------- statistics

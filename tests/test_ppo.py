@@ -171,6 +171,7 @@ def test_a_short_training_run_beats_a_random_policy():
         learning_rate=3e-4,
         lr_decay=1.0,
         curriculum=False,
+        reward_scale=1.0,  # returns here are a few units; the default 0.1 is sized for the paper's setting
         seed=0,
         policy_kwargs=TINY_NET,
     )

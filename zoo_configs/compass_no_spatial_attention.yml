@@ -20,6 +20,7 @@ PersistentMonitoring-v0:
   ent_coef: 0.01
   curriculum: true
   curriculum_steps: 1800000
+  reward_scale: 0.1
 
 # The same setting, sized for CPU training on 2 cores (about 190 agent-steps/s; see docs/benchmarks.md).
 PersistentMonitoringCPU-v0:
@@ -38,6 +39,7 @@ PersistentMonitoringCPU-v0:
   ent_coef: 0.01
   curriculum: true
   curriculum_steps: 1800000
+  reward_scale: 0.1
 
 # A tiny setting (K=30, M=2, N=2, B=10) for smoke runs: seconds on a laptop.
 PersistentMonitoringTiny-v0:
@@ -51,3 +53,4 @@ PersistentMonitoringTiny-v0:
   learning_rate: !!float 3e-4
   lr_decay: 1.0
   curriculum_steps: 2000
+  reward_scale: 1.0

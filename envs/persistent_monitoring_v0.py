@@ -53,7 +53,12 @@ time_length_scale` are forgotten. GP: Matérn nu = 1.5, length scales (`space_le
 
 ## Rewards
 One team reward, the same for every agent: `R = w_info * IG - w_cov * CP - w_path * PP` (paper, Section IV-B).
-IG: the reduction of GP variance that this step's observations bring, summed over targets, averaged over nodes.
+IG: the reduction of GP variance that this step's observations bring, summed over targets. With
+`info_gain_at="nodes"` (default, the paper) it is averaged over the graph's nodes; with `info_gain_at="targets"` it
+is taken at each target's true position, which is where the paper's Avg Unc metric looks. The second is a
+privileged training signal (the true positions are also in `state`, which only the critic reads): the node-averaged
+IG mostly rewards misses in empty regions, and a policy trained on it gained twice Auction's return with Random's
+Avg Unc (docs/results.md).
 CP: for each agent, one minus the mean variance (over targets) at its node before the step's observations (observing
 where the belief is already certain is redundant), and 1 for an agent that ends on the node of an earlier agent of
 the same step; averaged over agents. PP: the distance travelled by all agents.
@@ -104,6 +109,8 @@ WINDOW_LENGTH_SCALES = 2.0
 AGENT_DISTANCE_CLIP = 1.0
 GP_JITTER = 1e-6
 DETECTION_POSITIONS = ("target", "agent")
+# Where the information gain is measured: over the graph's nodes (paper) or at the targets' true positions (ours).
+INFO_GAIN_SITES = ("nodes", "targets")
 # Node indices travel as int16 in the per-node neighbour table of the observation.
 MAX_NODES = np.iinfo(np.int16).max
 OBS_DTYPES = {"float16": np.float16, "float32": np.float32}
@@ -152,6 +159,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     :param horizon: delta, how far ahead (time units) the second GP prediction looks (ours: 0.2)
     :param reward_weights: (w_info, w_cov, w_path) of the team reward (paper's final weights: 1.5, 0.4, 0.1)
     :param detection_position: where a detection is recorded, "target" (authors' code) or "agent" (paper's text)
+    :param info_gain_at: where IG measures the variance reduction: "nodes" (paper: averaged over the graph's nodes)
+        or "targets" (at each target's true position, a privileged training signal; see the Rewards section)
     :param space_length_scale: spatial length scale of the GP kernel (authors' code: 0.1)
     :param time_length_scale: temporal length scale of the GP kernel, time units (ours: 0.4)
     :param obs_dtype: dtype of the node tensors, "float16" or "float32"
@@ -181,6 +190,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         horizon: float = 0.2,
         reward_weights: tuple[float, float, float] = PAPER_FINAL_REWARD_WEIGHTS,
         detection_position: str = "target",
+        info_gain_at: str = "nodes",
         space_length_scale: float = 0.1,
         time_length_scale: float = 0.4,
         obs_dtype: str = "float16",
@@ -192,7 +202,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             self, n_nodes=n_nodes, k_neighbors=k_neighbors, n_agents=n_agents, n_targets=n_targets,
             sensing_radius=sensing_radius, target_speed=target_speed, budget=budget, history=history,
             pool_stride=pool_stride, horizon=horizon, reward_weights=reward_weights,
-            detection_position=detection_position, space_length_scale=space_length_scale,
+            detection_position=detection_position, info_gain_at=info_gain_at, space_length_scale=space_length_scale,
             time_length_scale=time_length_scale, obs_dtype=obs_dtype, track_metrics=track_metrics,
             render_mode=render_mode, render_target=render_target,
         )  # fmt: skip
@@ -215,6 +225,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                  "three numbers >= 0 (w_info, w_cov, w_path)")  # fmt: skip
         _require("detection_position", detection_position, detection_position in DETECTION_POSITIONS,
                  f"one of {DETECTION_POSITIONS}")  # fmt: skip
+        _require("info_gain_at", info_gain_at, info_gain_at in INFO_GAIN_SITES, f"one of {INFO_GAIN_SITES}")
         _require("space_length_scale", space_length_scale, _is_real(space_length_scale) and space_length_scale > 0,
                  "a number > 0")  # fmt: skip
         _require("time_length_scale", time_length_scale, _is_real(time_length_scale) and time_length_scale > 0,
@@ -239,6 +250,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.horizon = float(horizon)
         self.reward_weights = tuple(float(w) for w in reward_weights)
         self.detection_position = detection_position
+        self.info_gain_at = info_gain_at
         self.space_length_scale = float(space_length_scale)
         self.time_length_scale = float(time_length_scale)
         self.obs_dtype = obs_dtype
@@ -344,11 +356,15 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         belief = self._belief
         belief.forget_before(self.time - belief.window)
         _, var_before = belief.predict_at_query_points([self.time])
+        target_var_before = self._variance_at_targets() if self.info_gain_at == "targets" else None
         self._record_observations()
         mean, var = belief.predict_at_query_points([self.time, self.time + self.horizon])
         self._update_features(mean, var)
 
-        info_gain = float((var_before - var[:, : self.n_nodes]).sum(0).mean())
+        if target_var_before is None:
+            info_gain = float((var_before - var[:, : self.n_nodes]).sum(0).mean())
+        else:
+            info_gain = float((target_var_before - self._variance_at_targets()).sum())
         # An agent's observation is redundant where the belief is already certain; an agent that ends on the node of
         # an earlier agent of the same step observes nothing new at all and pays the full penalty.
         redundancy = 1.0 - var_before[:, destinations].mean(0)
@@ -446,6 +462,11 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 raise ValueError(f"action {a} of {agent} is not a valid move from node {node}; valid actions: {valid}")
             moves[m] = a
         return moves
+
+    def _variance_at_targets(self) -> np.ndarray:
+        """(N,) the GP variance of each target at its own true position now."""
+        _, var = self._belief.predict(self.routes.positions(self.time), self.time)
+        return np.diagonal(var).copy()
 
     def _record_observations(self) -> None:
         """Sense every target from every agent's node and add the team's shared observations to the belief."""

@@ -584,6 +584,41 @@ def test_info_gain_and_coverage_penalty_follow_their_definitions():
         assert info["coverage_penalty"] == pytest.approx(per_agent.mean(), abs=1e-9)
 
 
+def test_info_gain_at_targets_is_the_variance_reduction_at_the_true_positions():
+    """With info_gain_at="targets", IG sums each target's variance reduction at its own true position (never
+    negative); the other reward terms are those of the node-averaged variant."""
+    env = make_env(sensing_radius=0.2, info_gain_at="targets")
+    nodes_env = make_env(sensing_radius=0.2)
+    rng = np.random.default_rng(11)
+    observations, _ = env.reset(seed=5)
+    nodes_env.reset(seed=5)
+    gains = []
+    for _ in range(8):
+        before = copy.deepcopy(env._belief)
+        actions = masked_actions(rng, observations)
+        observations, _, _, _, infos = env.step(actions)
+        _, _, _, _, nodes_infos = nodes_env.step(actions)
+        before.forget_before(env.time - before.window)
+        targets = env.routes.positions(env.time)
+        expected = sum(
+            before.predict(targets[j : j + 1], env.time)[1][j, 0]
+            - env._belief.predict(targets[j : j + 1], env.time)[1][j, 0]
+            for j in range(env.n_targets)
+        )
+        info = infos["agent_0"]
+        assert info["info_gain"] == pytest.approx(expected, abs=1e-9)
+        assert info["info_gain"] >= -1e-12  # observations never add variance
+        assert info["coverage_penalty"] == nodes_infos["agent_0"]["coverage_penalty"]
+        assert info["path_penalty"] == nodes_infos["agent_0"]["path_penalty"]
+        gains.append(info["info_gain"])
+    assert max(gains) > 0.1  # the wide sensing radius makes some step observe near a target
+
+
+def test_info_gain_at_rejects_unknown_sites():
+    with pytest.raises(ValueError, match="info_gain_at"):
+        make_env(info_gain_at="grid")
+
+
 # ----------------------------------------------------------------------------------------------------- physics
 def test_moves_follow_edges_and_time_advances_by_the_longest_move():
     env = make_env(n_nodes=30, k_neighbors=4, budget=15)

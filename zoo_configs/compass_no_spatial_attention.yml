@@ -21,16 +21,19 @@ PersistentMonitoring-v0:
   curriculum: true
   curriculum_steps: 1800000
   reward_scale: 0.1
+  env_kwargs:
+    info_gain_at: targets
 
-# The same setting, sized for CPU training on 2 cores (about 190 agent-steps/s; see docs/benchmarks.md).
+# The same setting sized for 2 CPU cores (about 150 agent-steps/s with two runs side by side): a smaller
+# network, 2 epochs, 1M agent steps, the paper's curriculum compressed to its first half (docs/zoo.md).
 PersistentMonitoringCPU-v0:
   n_envs: 16
-  n_timesteps: !!float 3e6
+  n_timesteps: !!float 1e6
   policy: 'CompassPolicy'
   policy_kwargs: "dict(d_model=64, n_heads=4, n_layers=1, spatial_attention=False)"
   n_steps: 100
   batch_size: 240
-  n_epochs: 3
+  n_epochs: 2
   learning_rate: !!float 1e-4
   lr_decay: 0.1
   gamma: 0.99
@@ -38,8 +41,10 @@ PersistentMonitoringCPU-v0:
   clip_range: 0.2
   ent_coef: 0.01
   curriculum: true
-  curriculum_steps: 1800000
+  curriculum_steps: 500000
   reward_scale: 0.1
+  env_kwargs:
+    info_gain_at: targets
 
 # A tiny setting (K=30, M=2, N=2, B=10) for smoke runs: seconds on a laptop.
 PersistentMonitoringTiny-v0:

@@ -82,7 +82,8 @@ def test_every_block_loads_in_the_zoo_format(name, env_id):
     config = load_hyperparameters(CONFIGS / name, env_id)
     assert (config.env_id, config.n_envs, config.n_timesteps) == (env_id, raw["n_envs"], int(raw["n_timesteps"]))
     assert config.policy == "CompassPolicy" and config.raw == raw
-    assert set(config.algo_kwargs) == set(raw) - {"n_envs", "n_timesteps", "policy"}
+    assert set(config.algo_kwargs) == set(raw) - {"n_envs", "n_timesteps", "policy", "env_kwargs"}
+    assert config.env_kwargs == raw.get("env_kwargs", {})
     assert isinstance(config.algo_kwargs["policy_kwargs"], dict)
     assert {"d_model", "n_heads"} <= set(config.algo_kwargs["policy_kwargs"])
     for key in set(raw) - set(ZOO_KEYS):

@@ -10,7 +10,8 @@ the env and for the random baseline). Each finished run is appended at once to `
 so an interrupted evaluation resumes where it stopped; a run that crashes is written to ``errors.csv`` and the
 others go on. Learned methods come from the model files given with ``--models``; a method without one is skipped,
 never replaced. Outputs, all in ``--out``: ``runs.csv``, ``table1.md`` (the paper's Table I layout), ``table2.md``
-(ablations), ``fig3_uncertainty.png`` (Avg Unc over mission time), ``fig1_episode.png`` (one episode).
+(ablations), ``comparison.md`` (COMPASS against each method at the default setting: means, standard errors and
+paired differences), ``fig3_uncertainty.png`` (Avg Unc over mission time), ``fig1_episode.png`` (one episode).
 """
 
 from __future__ import annotations
@@ -385,6 +386,41 @@ def table2(rows: list[dict[str, Any]], n_nodes: int, n_agents: int, runs: int, w
     return "\n".join(lines) + "\n"
 
 
+def comparison(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agents: int) -> str:
+    """COMPASS against every other method at one setting: means ± standard errors and paired differences.
+
+    Runs are paired by their index (every method met the same episodes), so the standard error of a difference is
+    that of the per-run differences. The last column says whether COMPASS is better by more than two standard errors
+    of the difference, by more than one, or not.
+    """
+    rows = _select(rows, n_nodes=n_nodes, n_agents=n_agents)
+    reference = {row["run"]: row for row in _select(rows, method="compass")}
+    others = [m for m in methods if m != "compass" and _select(rows, method=m)]
+    if not reference or not others:
+        return ""
+    lines = [f"K={n_nodes}, M={n_agents}: mean ± standard error; Δ = method - COMPASS over the paired runs", ""]
+    lines += [
+        "| Metric | Method | runs | mean ± SE | Δ ± SE | COMPASS better |",
+        "|---|---|---:|---:|---:|---|",
+    ]
+    for name, label, lower_is_better in (*TABLE1_METRICS[:2], ("rmse", "RMSE", True), *TABLE1_METRICS[2:]):
+        for method in ("compass", *others):
+            selected = _select(rows, method=method)
+            values = np.array([row[name] for row in selected])
+            cell = f"{values.mean():.3f} ± {values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0:.3f}"
+            if method == "compass":
+                lines.append(f"| {label} | {LABELS[method]} | {len(values)} | {cell} | | |")
+                continue
+            delta = np.array([row[name] - reference[row["run"]][name] for row in selected if row["run"] in reference])
+            se = delta.std(ddof=1) / np.sqrt(len(delta)) if len(delta) > 1 else float("nan")
+            margin = delta.mean() if lower_is_better else -delta.mean()
+            verdict = "yes, > 2 SE" if margin > 2 * se else "yes, > 1 SE" if margin > se else "no"
+            lines.append(
+                f"| {label} | {LABELS[method]} | {len(values)} | {cell} | {delta.mean():+.3f} ± {se:.3f} | {verdict} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agents: int, path: Path) -> None:
     """Avg Unc over mission time at the default setting: mean and a std band per method."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -467,6 +503,7 @@ def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str
         args.out / "table1.md", table1(rows, methods, args.nodes, args.agents, args.runs, default_nodes, args.std)
     )
     _write_text(args.out / "table2.md", table2(rows, default_nodes, default_agents, args.runs, args.std))
+    _write_text(args.out / "comparison.md", comparison(rows, methods, default_nodes, default_agents))
     figure3(rows, methods, default_nodes, default_agents, args.out / "fig3_uncertainty.png")
     shown = next((m for m in ("compass", *methods) if m in methods), methods[0])
     extra = tuple(sorted(shared_env_kwargs(args).items()))
@@ -521,7 +558,9 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"compass eval: error: {error}") from None
     failures = run_all(plan_runs(args, methods), models, args.out, args.workers, not args.no_progress)
     write_reports(args, methods, models)
-    print(f"results in {args.out}/: runs.csv, table1.md, table2.md, fig3_uncertainty.png, fig1_episode.png")
+    print(
+        f"results in {args.out}/: runs.csv, table1.md, table2.md, comparison.md, fig3_uncertainty.png, fig1_episode.png"
+    )
     if failures:
         raise SystemExit(f"compass eval: {failures} run(s) failed; see {args.out / 'errors.csv'} (rerun to retry)")
 

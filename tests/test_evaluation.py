@@ -402,6 +402,35 @@ def test_table2_lists_the_full_model_and_the_ablations_present(reference):
         assert all(number(shown[m]) == f"{group[m]:.{digits}f}" for m in shown)
 
 
+def test_comparison_pairs_the_runs_and_grades_the_differences():
+    """Paired differences against COMPASS: mean and standard error of the per-run differences, with the verdict."""
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0.5, 1.0, size=20)  # per-episode difficulty, shared by all methods (common random numbers)
+    shifts = {"compass": 0.0, "auction": 0.05, "random": 0.0, "coverage": -0.05}
+    rows = []
+    for method, shift in shifts.items():
+        noise = rng.normal(0.0, 0.01, size=20) if method != "compass" else np.zeros(20)
+        noise -= noise.mean()  # the mean difference is exactly the shift
+        for run in range(20):
+            value = base[run] + shift + noise[run]
+            rows.append(dict(method=method, n_nodes=200, n_agents=3, run=run, avg_unc=value, jsd=value, rmse=value,
+                             min_visits=-value, avg_visits=-value))  # fmt: skip
+    rows.append(dict(rows[-1], n_nodes=100))  # another setting is left out
+    text = ev.comparison(rows, ["compass", "auction", "random", "coverage"], 200, 3)
+    table = {(cells_of(line)[0], cells_of(line)[1]): cells_of(line)[2:] for line in text.splitlines() if "|" in line}
+    for method, verdict in (("Auction", "yes, > 2 SE"), ("Random", "no"), ("Coverage", "no")):
+        for metric in ("Avg Unc", "Avg JSD", "RMSE", "Min Visits", "Avg Visits"):
+            runs, _, delta, shown_verdict = table[(metric, method)]
+            assert runs == "20" and shown_verdict == verdict, (metric, method)
+        selected = [r for r in rows if r["method"] == method.lower() and r["n_nodes"] == 200]
+        differences = np.array([r["avg_unc"] for r in selected]) - base
+        expected = f"{differences.mean():+.3f} ± {differences.std(ddof=1) / np.sqrt(20):.3f}"
+        assert table[("Avg Unc", method)][2] == expected
+    # The unpaired spread of the episodes (std of base, about 0.15) would hide a 0.05 shift; the pairing shows it.
+    assert float(table[("Avg Unc", "Auction")][2].split(" ± ")[1]) < 0.01
+    assert ev.comparison([r for r in rows if r["method"] != "compass"], list(shifts), 200, 3) == ""
+
+
 # --------------------------------------------------------------------------------------------- figures
 @pytest.mark.parametrize("name", ["fig3_uncertainty.png", "fig1_episode.png"])
 def test_figures_are_real_pictures(reference, name):

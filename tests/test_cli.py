@@ -19,7 +19,7 @@ from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
 
-from compass_sb3 import CompassPPO
+from compass_sb3 import CompassPPO, demo
 from compass_sb3.cli import main as cli_main
 from compass_sb3.enjoy import build_parser as enjoy_parser
 from compass_sb3.enjoy import find_model
@@ -351,21 +351,32 @@ def test_compass_dispatches_to_the_subcommand(tmp_path, capsys):
 
 
 def test_the_compass_console_script_runs_the_demo(tmp_path):
-    """``compass demo`` (a brief tiny training run, then ``compass eval`` against the baselines), kept short."""
+    """``compass demo``: a brief tiny training run and its evaluation, then the shipped model against the baselines
+    at the paper's setting (kept short: one run per method)."""
     script = Path(sys.executable).parent / "compass"
     assert script.is_file()
     out = tmp_path / "demo"
-    result = subprocess.run([str(script), "demo", "--out", str(out), "-n", "320", "--runs", "1"],
+    result = subprocess.run([str(script), "demo", "--out", str(out), "-n", "320", "--runs", "1", "--model-runs", "1"],
                             env={**os.environ, "MPLBACKEND": "Agg"}, capture_output=True, text=True,
-                            timeout=180)  # fmt: skip
+                            timeout=240)  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert f"TensorBoard: tensorboard --logdir {out / 'runs'}" in result.stdout and "COMPASS" in result.stdout
+    assert f"TensorBoard: tensorboard --logdir {out / 'runs'}" in result.stdout
+    assert "compass_k200_m3.zip at the paper's setting" in result.stdout
     assert CompassPPO.load(out / "logs" / "compass_ppo" / f"{TINY}_1" / f"{TINY}.zip").num_timesteps == 320
     assert list((out / "runs" / f"{TINY}_1").glob("events.out.tfevents.*"))
     eval_files = {"runs.csv", "table1.md", "table2.md", "fig3_uncertainty.png", "fig1_episode.png"}
-    assert eval_files <= {p.name for p in (out / "eval").iterdir()}
-    for figure in ("fig3_uncertainty.png", "fig1_episode.png"):
-        with Image.open(out / "eval" / figure) as image:
-            assert image.size[0] > 100 and image.size[1] > 100, figure
-    table = (out / "eval" / "table1.md").read_text()
-    assert all(method in table for method in ("COMPASS", "Auction", "Coverage", "Random"))
+    for folder, n_nodes in (("tiny_eval", 30), ("eval", 200)):
+        assert eval_files <= {p.name for p in (out / folder).iterdir()}
+        for figure in ("fig3_uncertainty.png", "fig1_episode.png"):
+            with Image.open(out / folder / figure) as image:
+                assert image.size[0] > 100 and image.size[1] > 100, figure
+        table = (out / folder / "table1.md").read_text()
+        assert all(method in table for method in ("COMPASS", "Auction", "Coverage", "Random"))
+        assert f"| {n_nodes} |" in table and table in result.stdout
+
+
+def test_demo_refuses_a_missing_model_before_training(tmp_path, capsys):
+    with pytest.raises(SystemExit) as error:
+        demo.main(["--out", str(tmp_path / "demo"), "--model", str(tmp_path / "missing.zip")])
+    assert error.value.code == 2 and "--model: no model file" in capsys.readouterr().err
+    assert not (tmp_path / "demo").exists()

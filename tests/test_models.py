@@ -1,0 +1,45 @@
+"""The shipped model (``models/``): it loads, matches its model card's setting, and monitors better than Random."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from compass_sb3 import evaluation
+from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.ppo import CompassPPO
+from compass_sb3.registration import PAPER_SETTING
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+SHIPPED = MODELS / "compass_k200_m3.zip"
+# The model card's training length (models/README.md) and the size bound of the issue that asked for it.
+TRAINED_AGENT_STEPS = 480_000
+MAX_MODEL_BYTES = 10 * 2**20
+
+
+@pytest.fixture(scope="module")
+def model():
+    return CompassPPO.load(SHIPPED, device="cpu")
+
+
+def test_the_shipped_model_is_small_and_is_the_full_compass_architecture(model):
+    assert SHIPPED.stat().st_size < MAX_MODEL_BYTES
+    assert model.num_timesteps >= TRAINED_AGENT_STEPS
+    switches = evaluation.METHOD_SWITCHES["compass"]
+    assert {key: model.policy_kwargs.get(key, True) for key in switches} == switches
+    env = persistent_monitoring_v0.parallel_env(**PAPER_SETTING)
+    assert model.observation_space == env.observation_space("agent_0")
+    assert model.action_space == env.action_space("agent_0")
+
+
+def test_the_shipped_model_has_less_uncertainty_than_random_on_paired_episodes(tmp_path):
+    """Eight paired episodes at the paper's setting, on evaluation seeds: COMPASS's Avg Unc is lower on average by
+    more than two standard errors of the paired difference (docs/results.md has the 50-run numbers)."""
+    evaluation.main(
+        ["--models", f"compass={SHIPPED}", "--methods", "compass", "random", "--nodes", "200", "--agents", "3",
+         "--runs", "8", "--fig3-runs", "8", "--workers", "2", "--no-progress", "--out", str(tmp_path)]
+    )  # fmt: skip
+    rows = evaluation.read_results(tmp_path / "runs.csv")
+    by_method = {m: {r["run"]: r["avg_unc"] for r in rows if r["method"] == m} for m in ("compass", "random")}
+    differences = np.array([by_method["random"][run] - by_method["compass"][run] for run in range(8)])
+    assert differences.mean() > 2 * differences.std(ddof=1) / np.sqrt(len(differences)), differences

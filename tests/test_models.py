@@ -13,7 +13,7 @@ from compass_sb3.registration import PAPER_SETTING
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = MODELS / "compass_k200_m3.zip"
 # The model card's training length (models/README.md) and the size bound of the issue that asked for it.
-TRAINED_AGENT_STEPS = 480_000
+TRAINED_AGENT_STEPS = 1_000_000
 MAX_MODEL_BYTES = 10 * 2**20
 
 

@@ -26,7 +26,6 @@ DEMO_TIMESTEPS = 12_000
 DEMO_RUNS = 20
 # The shipped model (in the repository, next to this package) and its evaluation runs per method.
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "compass_k200_m3.zip"
-SHIPPED_SETTING = PAPER_SETTING
 SHIPPED_RUNS = 20
 GRID_KEYS = ("n_nodes", "n_agents", "n_targets", "budget")
 
@@ -67,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     )  # fmt: skip
     tiny_table = evaluate(folder / f"{DEMO_ENV}.zip", ENV_IDS[DEMO_ENV], args.runs, args.out / "tiny_eval")
-    shipped_table = evaluate(args.model, SHIPPED_SETTING, args.model_runs, args.out / "eval")
+    shipped_table = evaluate(args.model, PAPER_SETTING, args.model_runs, args.out / "eval")
     print(f"\nBrief training ({args.n_timesteps} agent steps) on the tiny setting, {args.runs} runs per method:\n")
     print(tiny_table)
     print(f"The trained model {args.model.name} at the paper's setting, {args.model_runs} runs per method:\n")

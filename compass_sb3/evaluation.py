@@ -62,6 +62,8 @@ TABLE1_METRICS = (
     ("min_visits", "Min Visits", False),
     ("avg_visits", "Avg Visits", False),
 )
+# comparison.md's metrics: Table I's with RMSE after JSD.
+COMPARISON_METRICS = (*TABLE1_METRICS[:2], ("rmse", "RMSE", True), *TABLE1_METRICS[2:])
 TABLE2_METRICS = (("avg_unc", "Uncertainty", True), ("rmse", "RMSE", True), ("avg_visits", "Visits", False))
 RESULT_COLUMNS = (
     "method", "n_nodes", "n_agents", "n_targets", "budget", "run", "seed",
@@ -403,7 +405,7 @@ def comparison(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_a
         "| Metric | Method | runs | mean ± SE | Δ ± SE | COMPASS better |",
         "|---|---|---:|---:|---:|---|",
     ]
-    for name, label, lower_is_better in (*TABLE1_METRICS[:2], ("rmse", "RMSE", True), *TABLE1_METRICS[2:]):
+    for name, label, lower_is_better in COMPARISON_METRICS:
         for method in ("compass", *others):
             selected = _select(rows, method=method)
             values = np.array([row[name] for row in selected])

@@ -361,10 +361,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         mean, var = belief.predict_at_query_points([self.time, self.time + self.horizon])
         self._update_features(mean, var)
 
-        if target_var_before is None:
-            info_gain = float((var_before - var[:, : self.n_nodes]).sum(0).mean())
-        else:
+        if self.info_gain_at == "targets":
             info_gain = float((target_var_before - self._variance_at_targets()).sum())
+        else:
+            info_gain = float((var_before - var[:, : self.n_nodes]).sum(0).mean())
         # An agent's observation is redundant where the belief is already certain; an agent that ends on the node of
         # an earlier agent of the same step observes nothing new at all and pays the full penalty.
         redundancy = 1.0 - var_before[:, destinations].mean(0)

@@ -35,6 +35,7 @@ from compass_sb3.buffers import TeamDictRolloutBuffer
 from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.policies import CompassPolicy, ObservationLayout
+from compass_sb3.validation import is_integer, is_real, require
 
 METRIC_KEYS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # Team episodes whose statistics are averaged in the logs (SB3's ep_info_buffer keeps 100 too).
@@ -111,24 +112,22 @@ class CompassPPO(PPO):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        if not isinstance(lr_decay, (int, float)) or isinstance(lr_decay, bool) or not 0 < lr_decay <= 1:
-            raise ValueError(f"lr_decay must be a number in (0, 1], got {lr_decay!r}")
-        if not isinstance(curriculum, bool):
-            raise ValueError(f"curriculum must be True or False, got {curriculum!r}")
-        if not isinstance(curriculum_steps, int) or isinstance(curriculum_steps, bool) or curriculum_steps < 1:
-            raise ValueError(f"curriculum_steps must be an integer >= 1, got {curriculum_steps!r}")
-        weights_ok = isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
-        if not weights_ok or not all(isinstance(w, (int, float)) and not isinstance(w, bool) and w >= 0
-                                     for w in reward_weights):  # fmt: skip
-            raise ValueError(f"reward_weights must be three numbers >= 0, got {reward_weights!r}")
-        if torch_threads is not None and (not isinstance(torch_threads, int) or torch_threads < 1):
-            raise ValueError(f"torch_threads must be None or an integer >= 1, got {torch_threads!r}")
+        require("lr_decay", lr_decay, is_real(lr_decay) and 0 < lr_decay <= 1, "a number in (0, 1]")
+        require("curriculum", curriculum, isinstance(curriculum, bool), "True or False")
+        require("curriculum_steps", curriculum_steps, is_integer(curriculum_steps) and curriculum_steps >= 1,
+                "an integer >= 1")  # fmt: skip
+        require("reward_weights", reward_weights,
+                isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
+                and all(is_real(w) and w >= 0 for w in reward_weights),
+                "three numbers >= 0")  # fmt: skip
+        require("reward_scale", reward_scale, is_real(reward_scale) and reward_scale > 0, "a number > 0")
+        require("torch_threads", torch_threads,
+                torch_threads is None or (is_integer(torch_threads) and torch_threads >= 1),
+                "None or an integer >= 1")  # fmt: skip
         self.lr_decay = lr_decay
         self.curriculum = curriculum
         self.curriculum_steps = curriculum_steps
         self.reward_weights = tuple(reward_weights)
-        if not isinstance(reward_scale, (int, float)) or isinstance(reward_scale, bool) or reward_scale <= 0:
-            raise ValueError(f"reward_scale must be a number > 0, got {reward_scale!r}")
         self.reward_scale = float(reward_scale)
         self.torch_threads = torch_threads
         self.schedule = LinearCurriculum()

@@ -29,6 +29,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from supersuit.vector import ConcatVecEnv, MarkovVectorEnv, ProcConcatVec
 
 from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.validation import is_integer, require
 
 ParallelEnvFactory = Callable[[], ParallelEnv]
 
@@ -86,8 +87,7 @@ class CompassVecEnv(VecEnv):
     def __init__(self, env_fns: Sequence[ParallelEnvFactory], num_cpus: int = 0) -> None:
         if len(env_fns) < 1:
             raise ValueError(f"env_fns must hold at least one constructor, got {len(env_fns)}")
-        if not isinstance(num_cpus, int) or isinstance(num_cpus, bool) or num_cpus < 0:
-            raise ValueError(f"num_cpus must be an integer >= 0, got {num_cpus!r}")
+        require("num_cpus", num_cpus, is_integer(num_cpus) and num_cpus >= 0, "an integer >= 0")
         probe = env_fns[0]()
         self.n_env_copies = len(env_fns)
         self.agents_per_env = len(probe.possible_agents)
@@ -208,8 +208,7 @@ def make_vec_env(
     :param num_cpus: worker processes; 0 steps all copies in this process
     :param env_fn: the ParallelEnv constructor
     """
-    if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
-        raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+    require("n_envs", n_envs, is_integer(n_envs) and n_envs >= 1, "an integer >= 1")
     env_fns = [functools.partial(env_fn, **(env_kwargs or {})) for _ in range(n_envs)]
     vec_env = CompassVecEnv(env_fns, num_cpus=num_cpus)
     if seed is not None:

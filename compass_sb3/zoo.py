@@ -32,6 +32,7 @@ import yaml
 from stable_baselines3.common.utils import LinearSchedule
 
 from compass_sb3.ppo import CompassPPO
+from compass_sb3.validation import is_integer, is_real
 
 ALGOS: dict[str, type[CompassPPO]] = {"compass_ppo": CompassPPO}
 # Keys the zoo itself reads (the rest go to the algorithm).
@@ -189,10 +190,10 @@ def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], wher
         if key not in block:
             raise ConfigError(f"{where}: {key} is required")
     n_envs = block.get("n_envs", 1)
-    if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
+    if not is_integer(n_envs) or n_envs < 1:
         raise ConfigError(f"{where}: n_envs must be an integer >= 1, got {n_envs!r}")
     n_timesteps = block["n_timesteps"]
-    if not isinstance(n_timesteps, (int, float)) or isinstance(n_timesteps, bool) or n_timesteps < 1:
+    if not is_real(n_timesteps) or n_timesteps < 1:
         raise ConfigError(f"{where}: n_timesteps must be a number >= 1, got {n_timesteps!r}")
     if not isinstance(block["policy"], str):
         raise ConfigError(f"{where}: policy must be a policy name such as 'CompassPolicy', got {block['policy']!r}")

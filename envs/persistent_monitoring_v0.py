@@ -100,6 +100,7 @@ from compass_sb3.envs.history import PooledHistory, to_dtype
 from compass_sb3.envs.metrics import belief_metrics, metric_grid
 from compass_sb3.envs.rendering import Scene, draw, map_grid
 from compass_sb3.envs.targets import TargetRoutes
+from compass_sb3.validation import is_integer, is_real, require
 
 # The paper's reward weights at the end of its curriculum (rho = 1): alpha_info, alpha_cov, alpha_path.
 PAPER_FINAL_REWARD_WEIGHTS = (1.5, 0.4, 0.1)
@@ -127,21 +128,6 @@ def parallel_env(**kwargs: Any) -> PersistentMonitoringEnv:
 
 
 raw_env = parallel_env
-
-
-def _require(name: str, value: Any, ok: bool, allowed: str) -> None:
-    if not ok:
-        raise ValueError(f"{name} must be {allowed}, got {value!r}")
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
-def _is_real(value: Any) -> bool:
-    return (
-        isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and np.isfinite(value)
-    )
 
 
 class PersistentMonitoringEnv(ParallelEnv, EzPickle):
@@ -206,37 +192,38 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             time_length_scale=time_length_scale, obs_dtype=obs_dtype, track_metrics=track_metrics,
             render_mode=render_mode, render_target=render_target,
         )  # fmt: skip
-        _require("n_nodes", n_nodes, _is_int(n_nodes) and 3 <= n_nodes <= MAX_NODES, f"an integer in [3, {MAX_NODES}]")
-        _require("k_neighbors", k_neighbors, _is_int(k_neighbors) and 1 <= k_neighbors < n_nodes,
-                 f"an integer in [1, n_nodes - 1] = [1, {n_nodes - 1}]")  # fmt: skip
-        _require("n_agents", n_agents, _is_int(n_agents) and 1 <= n_agents <= n_nodes,
-                 f"an integer in [1, n_nodes] = [1, {n_nodes}]")  # fmt: skip
-        _require("n_targets", n_targets, _is_int(n_targets) and n_targets >= 1, "an integer >= 1")
-        _require("sensing_radius", sensing_radius, _is_real(sensing_radius) and sensing_radius > 0, "a number > 0")
-        _require("target_speed", target_speed, _is_real(target_speed) and target_speed >= 0, "a number >= 0")
-        _require("budget", budget, _is_int(budget) and budget >= 1, "an integer >= 1")
-        _require("history", history, _is_int(history) and history >= 1, "an integer >= 1")
-        _require("pool_stride", pool_stride, _is_int(pool_stride) and pool_stride >= 1 and history % pool_stride == 0,
-                 f"an integer >= 1 that divides history ({history})")  # fmt: skip
-        _require("horizon", horizon, _is_real(horizon) and horizon >= 0, "a number >= 0")
-        _require("reward_weights", reward_weights,
-                 isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
-                 and all(_is_real(w) and w >= 0 for w in reward_weights),
-                 "three numbers >= 0 (w_info, w_cov, w_path)")  # fmt: skip
-        _require("detection_position", detection_position, detection_position in DETECTION_POSITIONS,
-                 f"one of {DETECTION_POSITIONS}")  # fmt: skip
-        _require("info_gain_at", info_gain_at, info_gain_at in INFO_GAIN_SITES, f"one of {INFO_GAIN_SITES}")
-        _require("space_length_scale", space_length_scale, _is_real(space_length_scale) and space_length_scale > 0,
-                 "a number > 0")  # fmt: skip
-        _require("time_length_scale", time_length_scale, _is_real(time_length_scale) and time_length_scale > 0,
-                 "a number > 0")  # fmt: skip
-        _require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
-        _require("track_metrics", track_metrics, isinstance(track_metrics, bool), "True or False")
-        _require("render_mode", render_mode, render_mode is None or render_mode in self.metadata["render_modes"],
-                 f"None or one of {self.metadata['render_modes']}")  # fmt: skip
-        _require("render_target", render_target,
-                 render_target is None or (_is_int(render_target) and 0 <= render_target < n_targets),
-                 f"None or an integer in [0, n_targets - 1] = [0, {n_targets - 1}]")  # fmt: skip
+        require("n_nodes", n_nodes, is_integer(n_nodes) and 3 <= n_nodes <= MAX_NODES,
+                f"an integer in [3, {MAX_NODES}]")  # fmt: skip
+        require("k_neighbors", k_neighbors, is_integer(k_neighbors) and 1 <= k_neighbors < n_nodes,
+                f"an integer in [1, n_nodes - 1] = [1, {n_nodes - 1}]")  # fmt: skip
+        require("n_agents", n_agents, is_integer(n_agents) and 1 <= n_agents <= n_nodes,
+                f"an integer in [1, n_nodes] = [1, {n_nodes}]")  # fmt: skip
+        require("n_targets", n_targets, is_integer(n_targets) and n_targets >= 1, "an integer >= 1")
+        require("sensing_radius", sensing_radius, is_real(sensing_radius) and sensing_radius > 0, "a number > 0")
+        require("target_speed", target_speed, is_real(target_speed) and target_speed >= 0, "a number >= 0")
+        require("budget", budget, is_integer(budget) and budget >= 1, "an integer >= 1")
+        require("history", history, is_integer(history) and history >= 1, "an integer >= 1")
+        require("pool_stride", pool_stride, is_integer(pool_stride) and pool_stride >= 1 and history % pool_stride == 0,
+                f"an integer >= 1 that divides history ({history})")  # fmt: skip
+        require("horizon", horizon, is_real(horizon) and horizon >= 0, "a number >= 0")
+        require("reward_weights", reward_weights,
+                isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
+                and all(is_real(w) and w >= 0 for w in reward_weights),
+                "three numbers >= 0 (w_info, w_cov, w_path)")  # fmt: skip
+        require("detection_position", detection_position, detection_position in DETECTION_POSITIONS,
+                f"one of {DETECTION_POSITIONS}")  # fmt: skip
+        require("info_gain_at", info_gain_at, info_gain_at in INFO_GAIN_SITES, f"one of {INFO_GAIN_SITES}")
+        require("space_length_scale", space_length_scale, is_real(space_length_scale) and space_length_scale > 0,
+                "a number > 0")  # fmt: skip
+        require("time_length_scale", time_length_scale, is_real(time_length_scale) and time_length_scale > 0,
+                "a number > 0")  # fmt: skip
+        require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
+        require("track_metrics", track_metrics, isinstance(track_metrics, bool), "True or False")
+        require("render_mode", render_mode, render_mode is None or render_mode in self.metadata["render_modes"],
+                f"None or one of {self.metadata['render_modes']}")  # fmt: skip
+        require("render_target", render_target,
+                render_target is None or (is_integer(render_target) and 0 <= render_target < n_targets),
+                f"None or an integer in [0, n_targets - 1] = [0, {n_targets - 1}]")  # fmt: skip
 
         self.n_nodes = n_nodes
         self.k_neighbors = k_neighbors
@@ -258,7 +245,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.render_mode = render_mode
         self.render_target = render_target
 
-        _require(
+        require(
             "k_neighbors",
             k_neighbors,
             graph_is_feasible(n_nodes, k_neighbors),

@@ -21,6 +21,7 @@ from torch import nn
 
 from compass_sb3.policies.layout import ObservationLayout, agents_from_state, targets_from_node_features
 from compass_sb3.policies.networks import NeighbourAttentionActor, SpatioTemporalEncoder, ValueHead
+from compass_sb3.validation import is_integer, require
 
 # Observation keys the encoder reads; equal across the agents of one team decision.
 TEAM_KEYS = ("node_history", "history_mask", "node_graph", "graph_neighbors")
@@ -80,12 +81,10 @@ class CompassPolicy(ActorCriticPolicy):
                 f"action_space must be Discrete({self.layout.n_actions}) to match the observation, got {action_space}"
             )
         for name, value in (("d_model", d_model), ("n_heads", n_heads), ("n_layers", n_layers)):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+            require(name, value, is_integer(value) and value >= 1, "an integer >= 1")
         if d_model % n_heads:
             raise ValueError(f"d_model ({d_model}) must be divisible by n_heads ({n_heads})")
-        if ff_dim is not None and (not isinstance(ff_dim, int) or ff_dim < 1):
-            raise ValueError(f"ff_dim must be None or an integer >= 1, got {ff_dim!r}")
+        require("ff_dim", ff_dim, ff_dim is None or (is_integer(ff_dim) and ff_dim >= 1), "None or an integer >= 1")
         if use_sde:
             raise ValueError("use_sde must be False: CompassPolicy acts in a discrete action space")
         self.d_model = d_model

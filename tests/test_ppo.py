@@ -82,6 +82,9 @@ def test_defaults_follow_the_paper_and_run_on_one_cpu_thread():
         (dict(curriculum_steps=0), "curriculum_steps"),
         (dict(reward_weights=(1.0, -1.0, 0.0)), "reward_weights"),
         (dict(torch_threads=0), "torch_threads"),
+        (dict(torch_threads=True), "torch_threads"),
+        (dict(lr_decay=float("nan")), "lr_decay"),
+        (dict(reward_scale=0.0), "reward_scale"),
     ],
 )
 def test_bad_hyperparameters_fail_at_construction(kwargs, match):

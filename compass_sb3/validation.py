@@ -1,0 +1,28 @@
+"""Checks of keyword values, shared by the env, the vec env, the policy, CompassPPO and the zoo loader.
+
+``bool`` is a subclass of ``int`` in Python, so ``isinstance(True, int)`` holds; a flag passed where a count or a
+weight is meant is a mistake, and none of these predicates accept one.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def is_integer(value: Any) -> bool:
+    """Whether ``value`` is a Python or numpy integer (not a bool)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def is_real(value: Any) -> bool:
+    """Whether ``value`` is a finite Python or numpy number (not a bool)."""
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    return number and bool(np.isfinite(value))
+
+
+def require(name: str, value: Any, ok: bool, allowed: str) -> None:
+    """Raise ``ValueError("<name> must be <allowed>, got <value>")`` unless ``ok``."""
+    if not ok:
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")

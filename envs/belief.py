@@ -190,11 +190,14 @@ class TargetBeliefs:
         if not return_var:
             return mean, None
         n_targets, n = self.n_targets, self.n_rows
-        masked_precision = self.precision * (self.member[:, :, None] & self.member[:, None, :])
         # The cross-covariance is shared by all targets, so one (N n, n) x (n, Q) product serves them all.
-        weighted = (masked_precision.reshape(n_targets * n, n) @ cross).reshape(n_targets, n, -1)
+        weighted = (self._masked_precision().reshape(n_targets * n, n) @ cross).reshape(n_targets, n, -1)
         var = 1.0 - np.einsum("jaq,aq->jq", weighted, cross)
         return mean, np.maximum(var, 0.0)
+
+    def _masked_precision(self) -> np.ndarray:
+        """(N, n, n) the inverses with the dummy (non-member) rows and columns zeroed."""
+        return self.precision * (self.member[:, :, None] & self.member[:, None, :])
 
     def predict_at_query_points(self, times, return_var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Posterior mean and variance at the query points for each time in ``times``: (N, T * Q), time-major."""
@@ -204,3 +207,15 @@ class TargetBeliefs:
         """Posterior mean and variance of every target at points ``xy`` (Q, 2) at time ``t``."""
         sq_dist = ((self.rows[:, None, :2] - np.asarray(xy, dtype=float)[None, :, :]) ** 2).sum(-1)
         return self.predict_from_cross(self.cross_covariance(sq_dist, [t]), return_var)
+
+    def variance_of_each_at(self, xy: np.ndarray, t: float) -> np.ndarray:
+        """(N,) the posterior variance of target ``j`` at its own point ``xy[j]`` (xy: (N, 2)) at time ``t``.
+
+        The diagonal of :meth:`predict`'s variance at ``xy``, without the other targets' N - 1 points each.
+        """
+        if self.n_rows == 0:
+            return np.ones(self.n_targets)
+        sq_dist = ((self.rows[:, None, :2] - np.asarray(xy, dtype=float)[None, :, :]) ** 2).sum(-1)
+        cross = self.cross_covariance(sq_dist, [t])  # (n, N): column j is target j's point
+        var = 1.0 - np.einsum("aj,jab,bj->j", cross, self._masked_precision(), cross)
+        return np.maximum(var, 0.0)

@@ -452,8 +452,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
 
     def _variance_at_targets(self) -> np.ndarray:
         """(N,) the GP variance of each target at its own true position now."""
-        _, var = self._belief.predict(self.routes.positions(self.time), self.time)
-        return np.diagonal(var).copy()
+        return self._belief.variance_of_each_at(self.routes.positions(self.time), self.time)
 
     def _record_observations(self) -> None:
         """Sense every target from every agent's node and add the team's shared observations to the belief."""

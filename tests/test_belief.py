@@ -55,6 +55,9 @@ def compare_with_sklearn(beliefs: TargetBeliefs, rng: np.random.Generator, t_now
     free_t = t_now + rng.uniform(-0.5, 0.5)
     mean_f, var_f = beliefs.predict(free_xy, free_t)
     assert mean_f.shape == var_f.shape == (beliefs.n_targets, len(free_xy))
+    own_xy = rng.random((beliefs.n_targets, 2))  # one point per target
+    var_own = beliefs.variance_of_each_at(own_xy, free_t)
+    assert var_own.shape == (beliefs.n_targets,)
     for j in range(beliefs.n_targets):
         for i, t in enumerate(times):
             mu, sd = sklearn_prediction(beliefs, j, beliefs.query_points, t)
@@ -63,6 +66,8 @@ def compare_with_sklearn(beliefs: TargetBeliefs, rng: np.random.Generator, t_now
         mu, sd = sklearn_prediction(beliefs, j, free_xy, free_t)
         np.testing.assert_allclose(mean_f[j], mu, atol=TOL, rtol=0)
         np.testing.assert_allclose(np.sqrt(var_f[j]), sd, atol=TOL, rtol=0)
+        _, sd_own = sklearn_prediction(beliefs, j, own_xy[j : j + 1], free_t)
+        np.testing.assert_allclose(np.sqrt(var_own[j]), sd_own[0], atol=TOL, rtol=0)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -240,6 +245,7 @@ def test_no_rows_predicts_the_prior(how):
     mean, var = beliefs.predict_at_query_points([1.0, 1.2])
     np.testing.assert_array_equal(mean, np.zeros((N_TARGETS, 14)))
     np.testing.assert_array_equal(var, np.ones((N_TARGETS, 14)))
+    np.testing.assert_array_equal(beliefs.variance_of_each_at(rng.random((N_TARGETS, 2)), 1.0), np.ones(N_TARGETS))
 
 
 def test_variance_stays_in_unit_interval():

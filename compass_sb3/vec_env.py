@@ -12,14 +12,20 @@ fixes what SuperSuit 3.11's own ``concat_vec_envs_v1`` + ``SB3VecEnvWrapper`` ge
 - **truncation**: an episode that ends by truncation sets ``info["TimeLimit.truncated"] = True`` so that SB3
   bootstraps the value of the last state (SuperSuit never sets it).
 - **info dicts**: one fresh dict per index (SuperSuit's processes return one shared empty dict for many indices).
-- **reset infos**: ``reset_infos`` holds one flat dict per index (SuperSuit's processes nest them per process).
+- **reset infos**: ``reset_infos`` holds one flat dict per index (SuperSuit's processes nest them per process),
+  and, as in SB3's own vec envs, an automatic reset at an episode's end writes its infos there instead of into the
+  last step's infos (SuperSuit merges them, so that a key both share, such as ``metrics``, showed the new episode).
+- **worker processes at exit**: SuperSuit's workers are not daemons, so a script that ends (or crashes) without
+  ``close()`` hung at exit while ``multiprocessing`` waited for them; the env copies still open are closed first.
 - **render_mode** and ``get_attr``/``set_attr``/``env_method``: answered here (in one process they reach the
   PettingZoo env of each index; across processes only ``render_mode`` can be answered).
 """
 
 from __future__ import annotations
 
+import atexit
 import functools
+import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -32,6 +38,19 @@ from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.validation import is_integer, require
 
 ParallelEnvFactory = Callable[[], ParallelEnv]
+# Vec envs with worker processes not closed yet; closed at exit, before multiprocessing joins their workers (atexit
+# runs its handlers last-registered first, and multiprocessing registered its own when SuperSuit imported it).
+_OPEN_WITH_WORKERS: weakref.WeakSet[CompassVecEnv] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_vec_envs() -> None:
+    for vec_env in list(_OPEN_WITH_WORKERS):
+        vec_env.close()
+
+
+# Carries an automatic reset's infos inside the last step's infos from the copies up to CompassVecEnv.
+AUTO_RESET_INFO_KEY = "_compass_auto_reset_info"
 
 
 class _SeededMarkovVectorEnv(MarkovVectorEnv):
@@ -44,9 +63,26 @@ class _SeededMarkovVectorEnv(MarkovVectorEnv):
     def __init__(self, par_env: ParallelEnv, seed_offset: int) -> None:
         super().__init__(par_env)
         self.seed_offset = seed_offset
+        self._stepping = False
+        self._auto_reset_infos: list[dict] | None = None
 
     def reset(self, seed: int | None = None, options: dict | None = None):
-        return super().reset(seed=None if seed is None else seed + self.seed_offset, options=options)
+        observations, infos = super().reset(seed=None if seed is None else seed + self.seed_offset, options=options)
+        if self._stepping:  # the automatic reset inside step(): keep its infos apart from the step's
+            self._auto_reset_infos, infos = infos, [{} for _ in infos]
+        return observations, infos
+
+    def step(self, actions):
+        self._stepping = True
+        try:
+            observations, rewards, terminations, truncations, infos = super().step(actions)
+        finally:
+            self._stepping = False
+        if self._auto_reset_infos is not None:
+            for info, reset_info in zip(infos, self._auto_reset_infos, strict=True):
+                info[AUTO_RESET_INFO_KEY] = reset_info
+            self._auto_reset_infos = None
+        return observations, rewards, terminations, truncations, infos
 
 
 class _CopyFactory:
@@ -111,6 +147,7 @@ class CompassVecEnv(VecEnv):
                 factories, observation_space, action_space, self.n_env_copies * self.agents_per_env, probe.metadata
             )
             self._process_starts = [int(chunk[0]) * self.agents_per_env for chunk in chunks]
+            _OPEN_WITH_WORKERS.add(self)
         self._next_seed: int | None = None
         self._next_options: dict | None = None
         super().__init__(self.n_env_copies * self.agents_per_env, observation_space, action_space)
@@ -158,9 +195,11 @@ class CompassVecEnv(VecEnv):
         infos = [dict(info) for info in raw_infos]
         for i in np.flatnonzero(dones):
             infos[i]["TimeLimit.truncated"] = bool(truncations[i] and not terminations[i])
+            self.reset_infos[i] = infos[i].pop(AUTO_RESET_INFO_KEY, {})
         return observations, np.asarray(rewards, dtype=np.float32), dones, infos
 
     def close(self) -> None:
+        _OPEN_WITH_WORKERS.discard(self)
         self.venv.close()
 
     def render(self, mode: str | None = None) -> np.ndarray | None:

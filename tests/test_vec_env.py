@@ -1,5 +1,8 @@
 """The per-agent SB3 vector env: each fix of SuperSuit's defects, the index layout, and SB3 itself on top."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from stable_baselines3 import PPO
@@ -88,6 +91,45 @@ def test_terminal_observation_is_the_last_observation_of_the_episode():
     for j in range(SMALL["n_agents"]):
         for key, value in env_obs[f"agent_{j}"].items():
             np.testing.assert_array_equal(infos[j]["terminal_observation"][key], value)
+
+
+def test_automatic_reset_infos_go_to_reset_infos_not_into_the_last_step(num_cpus):
+    """As SB3's vec envs do: the last step's infos are the env's own, the new episode's go to ``reset_infos``."""
+    kwargs = {**SMALL, "track_metrics": True}
+    vec_env = make_vec_env(2, kwargs, seed=7, num_cpus=num_cpus)
+    envs = [persistent_monitoring_v0.parallel_env(**kwargs) for _ in range(2)]
+    obs = vec_env.reset()
+    for e, env in enumerate(envs):
+        env.reset(seed=7 + e)
+    for _ in range(SMALL["budget"]):
+        actions = first_valid_actions(obs)
+        obs, _, _, infos = vec_env.step(actions)
+        m = SMALL["n_agents"]
+        env_infos = [
+            env.step({f"agent_{j}": int(actions[e * m + j]) for j in range(m)})[4] for e, env in enumerate(envs)
+        ]
+    new_episode_infos = [env.reset()[1] for env in envs]  # unseeded: each copy's RNG goes on, as the vec env's
+    for e in range(2):
+        for j in range(m):
+            last, reset = env_infos[e][f"agent_{j}"]["metrics"], new_episode_infos[e][f"agent_{j}"]["metrics"]
+            assert last != reset  # so that a merge of the two would show
+            assert infos[e * m + j]["metrics"] == last
+            assert vec_env.reset_infos[e * m + j]["metrics"] == reset
+            assert not any(key.startswith("_compass") for key in infos[e * m + j])
+    vec_env.close()
+
+
+def test_a_script_that_crashes_with_worker_processes_open_still_exits():
+    """SuperSuit's workers are not daemons: without the exit hook, multiprocessing waited for them forever."""
+    script = (
+        "from compass_sb3 import make_vec_env\n"
+        f"vec_env = make_vec_env(2, {SMALL!r}, seed=0, num_cpus=2)\n"
+        "vec_env.reset()\n"
+        "raise RuntimeError('user code fails before close()')\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    assert "user code fails before close()" in result.stderr
 
 
 def test_every_index_gets_its_own_info_dict(num_cpus):

@@ -200,10 +200,11 @@ def run(args: argparse.Namespace) -> Path:
     vec_env = build_vec_env(config, config.n_envs, seed, args.num_cpus)
     tensorboard_log = args.tensorboard_log or None
     if args.trained_agent is not None:
-        # As the zoo: the config's hyperparameters apply to the loaded model; its architecture stays as trained.
+        # As the zoo: the config's hyperparameters and --seed apply to the loaded model (without seed, SB3's load
+        # would reseed the env copies with the saved seed); its architecture stays as trained.
         continued = {key: value for key, value in config.algo_kwargs.items() if key != "policy_kwargs"}
         model = algo.load(args.trained_agent, env=vec_env, tensorboard_log=tensorboard_log, verbose=args.verbose,
-                          **continued)  # fmt: skip
+                          seed=seed, **continued)  # fmt: skip
         reset_num_timesteps = False
     else:
         model = algo(config.policy, vec_env, tensorboard_log=tensorboard_log, seed=seed, verbose=args.verbose,

@@ -166,11 +166,14 @@ def test_continuing_with_i_adds_steps_and_extends_the_tensorboard_run(trained, t
     assert steps[:2] == [160, 320] and steps[2:] and min(steps[2:]) > 320 and max(steps) == model.num_timesteps
 
 
-def test_continuing_applies_params_overrides(trained, tmp_path):
+def test_continuing_applies_params_overrides_and_the_new_seed(trained, tmp_path):
     first = experiment(trained) / f"{TINY}.zip"
-    train_main(train_args(tmp_path, "-i", str(first), "--eval-freq", "-1", "-params", "n_epochs:3", n=160))
+    extra = ("-i", str(first), "--eval-freq", "-1", "-params", "n_epochs:3", "--seed", "7")
+    train_main(train_args(tmp_path, *extra, n=160))
     assert yaml.safe_load((experiment(tmp_path) / TINY / "config.yml").read_text())["n_epochs"] == 3
-    assert CompassPPO.load(experiment(tmp_path) / f"{TINY}.zip").n_epochs == 3
+    continued = CompassPPO.load(experiment(tmp_path) / f"{TINY}.zip")
+    assert continued.n_epochs == 3
+    assert (CompassPPO.load(first).seed, continued.seed) == (0, 7)
 
 
 def test_a_killed_run_leaves_loadable_checkpoints_and_resumes(tmp_path):

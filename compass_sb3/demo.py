@@ -4,7 +4,8 @@
 
 1. trains COMPASS briefly on the tiny zoo block ``PersistentMonitoringTiny-v0`` (K=30, k=6, M=2, N=2, B=10)
    through ``compass train``, with TensorBoard logs in ``<out>/runs`` and the zoo layout in ``<out>/logs``, and
-   evaluates it against Auction, Coverage and Random on the tiny setting (``<out>/tiny_eval``);
+   evaluates it against Auction, Coverage and Random on the tiny setting (``<out>/tiny_eval/<run>``, one folder
+   per training run, named as its experiment folder: ``PersistentMonitoringTiny-v0_1``, ``_2``, ...);
 2. evaluates the shipped COMPASS model (``models/compass_k200_m3.zip``, trained at the paper's setting; see
    ``models/README.md``) against the same baselines at the paper's default setting (K=200, M=3, N=8, B=30) with
    ``compass eval``, writing ``runs.csv``, ``table1.md``, ``table2.md``, ``fig3_uncertainty.png`` and
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not args.model.is_file():
         parser.error(f"--model: no model file at {args.model} (the shipped one is models/compass_k200_m3.zip)")
-    for name in ("runs", "model_runs"):
+    for name in ("n_timesteps", "runs", "model_runs"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
 
@@ -65,7 +66,9 @@ def main(argv: list[str] | None = None) -> None:
              "--eval-episodes", "3", "--verbose", "0"]
         )
     )  # fmt: skip
-    tiny_table = evaluate(folder / f"{DEMO_ENV}.zip", ENV_IDS[DEMO_ENV], args.runs, args.out / "tiny_eval")
+    # Each demo trains a new model, so its evaluation gets its own folder (compass eval keeps one model per folder).
+    tiny_out = args.out / "tiny_eval" / folder.name
+    tiny_table = evaluate(folder / f"{DEMO_ENV}.zip", ENV_IDS[DEMO_ENV], args.runs, tiny_out)
     shipped_table = evaluate(args.model, PAPER_SETTING, args.model_runs, args.out / "eval")
     print(f"\nBrief training ({args.n_timesteps} agent steps) on the tiny setting, {args.runs} runs per method:\n")
     print(tiny_table)

@@ -2,12 +2,13 @@
 
 ::
 
-    compass eval --models compass=models/compass_k200_m3.zip stamp_star=models/stamp_star_k200_m3.zip \\
+    compass eval --models compass=models/compass_k200_m3.zip stamp_star=PATH \\
         --nodes 100 200 400 --agents 2 3 5 --runs 10 --out results
 
 Every method meets the same episodes (common random numbers: run ``r`` of a setting uses seed ``--seed + r`` for
 the env and for the random baseline). Each finished run is appended at once to ``runs.csv`` (one line, flushed),
-so an interrupted evaluation resumes where it stopped; a run that crashes is written to ``errors.csv`` and the
+so an interrupted evaluation resumes where it stopped (``evaluation.json`` keeps a folder to one ``--seed``,
+``--env-kwargs`` and model file per method); a run that crashes is written to ``errors.csv`` and the
 others go on. Learned methods come from the model files given with ``--models``; a method without one is skipped,
 never replaced. Outputs, all in ``--out``: ``runs.csv``, ``table1.md`` (the paper's Table I layout), ``table2.md``
 (ablations), ``comparison.md`` (COMPASS against each method at the default setting: means, standard errors and
@@ -20,6 +21,7 @@ import argparse
 import concurrent.futures
 import csv
 import functools
+import hashlib
 import json
 import multiprocessing
 import os
@@ -71,6 +73,8 @@ RESULT_COLUMNS = (
 )  # fmt: skip
 KEY_COLUMNS = ("method", "n_nodes", "n_agents", "n_targets", "budget", "run")
 EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
+# What a folder's runs were made with besides their keys (see check_folder_record).
+FOLDER_RECORD = "evaluation.json"
 
 
 @dataclass(frozen=True)
@@ -487,15 +491,36 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def check_same_env_kwargs(out: Path, env_kwargs: dict[str, Any]) -> None:
-    """Record the folder's ``--env-kwargs`` on first use; a later run with others would mix envs in one table."""
-    path = out / "env_kwargs.json"
-    if path.is_file():
-        recorded = json.loads(path.read_text())
-        if recorded != env_kwargs:
-            raise ValueError(f"{out} holds runs with --env-kwargs {recorded}, not {env_kwargs}; use another --out")
-        return
-    _write_text(path, json.dumps(env_kwargs, sort_keys=True))
+def model_digest(path: str | Path) -> str:
+    """SHA-256 of a model file: what identifies the model whose runs a folder holds."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def check_folder_record(out: Path, env_kwargs: dict[str, Any], seed: int, models: dict[str, str]) -> None:
+    """Keep ``evaluation.json``: what the folder's runs depend on besides their keys in ``runs.csv``.
+
+    A resumed evaluation skips every run whose method, setting and run index are in ``runs.csv``, so the runs must
+    also share ``--env-kwargs``, ``--seed`` and each learned method's model file (by content). They are recorded on
+    first use; a later command with others is refused instead of mixing them in one table.
+    """
+    path = out / FOLDER_RECORD
+    record = json.loads(path.read_text()) if path.is_file() else {"env_kwargs": env_kwargs, "seed": seed}
+    record.setdefault("models", {})
+    if record["env_kwargs"] != env_kwargs:
+        raise ValueError(
+            f"{out} holds runs with --env-kwargs {record['env_kwargs']}, not {env_kwargs}; use another --out"
+        )
+    if record["seed"] != seed:
+        raise ValueError(f"{out} holds runs from --seed {record['seed']}, not {seed}; use another --out")
+    for method, model_path in sorted(models.items()):
+        digest = model_digest(model_path)
+        if record["models"].setdefault(method, digest) != digest:
+            raise ValueError(f"{out} holds {method} runs of another model file than {model_path}; use another --out")
+    _write_text(path, json.dumps(record, sort_keys=True, indent=2) + "\n")
 
 
 def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str, str]) -> None:
@@ -555,7 +580,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"compass eval: error: {error}") from None
     args.out.mkdir(parents=True, exist_ok=True)
     try:
-        check_same_env_kwargs(args.out, shared_env_kwargs(args))
+        check_folder_record(args.out, shared_env_kwargs(args), args.seed, models)
     except ValueError as error:
         raise SystemExit(f"compass eval: error: {error}") from None
     failures = run_all(plan_runs(args, methods), models, args.out, args.workers, not args.no_progress)

@@ -368,7 +368,7 @@ def test_the_compass_console_script_runs_the_demo(tmp_path):
     assert CompassPPO.load(out / "logs" / "compass_ppo" / f"{TINY}_1" / f"{TINY}.zip").num_timesteps == 320
     assert list((out / "runs" / f"{TINY}_1").glob("events.out.tfevents.*"))
     eval_files = {"runs.csv", "table1.md", "table2.md", "fig3_uncertainty.png", "fig1_episode.png"}
-    for folder, n_nodes in (("tiny_eval", 30), ("eval", 200)):
+    for folder, n_nodes in ((f"tiny_eval/{TINY}_1", 30), ("eval", 200)):
         assert eval_files <= {p.name for p in (out / folder).iterdir()}
         for figure in ("fig3_uncertainty.png", "fig1_episode.png"):
             with Image.open(out / folder / figure) as image:

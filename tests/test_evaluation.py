@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import io
 import json
 import os
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from compass_sb3 import CompassPPO, make_vec_env
@@ -448,7 +450,8 @@ def test_env_kwargs_reach_every_run_and_are_kept_per_folder(tmp_path, capsys):
     out = tmp_path / "out"
     argv = [*SMALL, "--methods", "random", "--out", str(out), "--workers", "1", "--no-progress"]
     ev.main([*argv, "--env-kwargs", "k_neighbors:6", "target_speed:0.3"])
-    assert json.loads((out / "env_kwargs.json").read_text()) == {"k_neighbors": 6, "target_speed": 0.3}
+    record = json.loads((out / ev.FOLDER_RECORD).read_text())
+    assert record == {"env_kwargs": {"k_neighbors": 6, "target_speed": 0.3}, "seed": 100_000, "models": {}}
     (row,) = ev.read_results(out / "runs.csv")
     spec = ev.RunSpec("random", 30, 2, 2, 10, 0, row["seed"], (("k_neighbors", 6), ("target_speed", 0.3)))
     assert ev.evaluate_run(spec, None)["team_return"] == pytest.approx(row["team_return"])
@@ -456,3 +459,29 @@ def test_env_kwargs_reach_every_run_and_are_kept_per_folder(tmp_path, capsys):
         ev.main([*argv, "--env-kwargs", "k_neighbors:8"])
     with pytest.raises(SystemExit, match="set by the evaluation"):
         ev.main([*argv, "--env-kwargs", "n_nodes:50"])
+
+
+def test_a_folder_keeps_its_seed_and_model_files(models, tmp_path):
+    """Resuming matches runs by method, setting and run index: another --seed or model file must not reuse them."""
+    out = tmp_path / "out"
+    argv = [*SMALL, "--out", str(out), "--workers", "1", "--no-progress"]
+    ev.main([*argv, "--methods", "compass", "random", "--models", f"compass={models['compass']}"])
+    record = json.loads((out / ev.FOLDER_RECORD).read_text())
+    assert record["models"] == {"compass": hashlib.sha256(Path(models["compass"]).read_bytes()).hexdigest()}
+    rows = raw_rows(out / "runs.csv")
+    with pytest.raises(SystemExit, match="from --seed 100000, not 7"):
+        ev.main([*argv, "--methods", "random", "--seed", "7"])
+    other = tmp_path / "other.zip"  # the same architecture with other weights
+    model = CompassPPO.load(models["compass"])
+    with torch.no_grad():
+        next(model.policy.parameters()).add_(0.1)
+    model.save(other)
+    with pytest.raises(SystemExit, match="holds compass runs of another model file"):
+        ev.main([*argv, "--methods", "compass", "--models", f"compass={other}"])
+    assert raw_rows(out / "runs.csv") == rows  # nothing ran
+    # The same file under another name is the same model; a new method joins the record.
+    same = shutil.copy(models["compass"], tmp_path / "renamed.zip")
+    ev.main([*argv, "--methods", "compass", "no_presence", "random", "--models", f"compass={same}",
+             f"no_presence={models['no_presence']}"])  # fmt: skip
+    assert set(json.loads((out / ev.FOLDER_RECORD).read_text())["models"]) == {"compass", "no_presence"}
+    assert len(raw_rows(out / "runs.csv")) == len(rows) * 3 // 2

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from compass_sb3 import evaluation, train
 from compass_sb3.registration import ENV_IDS, PAPER_SETTING
+from compass_sb3.validation import positive_int
 
 DEMO_ENV = "PersistentMonitoringTiny-v0"
 # Agent steps of the brief training run (about a minute here) and evaluation runs per method on its setting.
@@ -48,16 +49,17 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="compass demo", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     parser.add_argument("--seed", type=int, default=0, help="training seed")
-    parser.add_argument("-n", "--n-timesteps", type=int, default=DEMO_TIMESTEPS, help="agent steps of training")
-    parser.add_argument("--runs", type=int, default=DEMO_RUNS, help="evaluation runs per method, tiny setting")
+    parser.add_argument(
+        "-n", "--n-timesteps", type=positive_int, default=DEMO_TIMESTEPS, help="agent steps of training"
+    )
+    parser.add_argument("--runs", type=positive_int, default=DEMO_RUNS, help="evaluation runs per method, tiny setting")
     parser.add_argument("--model", type=Path, default=SHIPPED_MODEL, help="trained COMPASS model (paper's setting)")
-    parser.add_argument("--model-runs", type=int, default=SHIPPED_RUNS, help="evaluation runs per method of --model")
+    parser.add_argument(
+        "--model-runs", type=positive_int, default=SHIPPED_RUNS, help="evaluation runs per method of --model"
+    )
     args = parser.parse_args(argv)
     if not args.model.is_file():
         parser.error(f"--model: no model file at {args.model} (the shipped one is models/compass_k200_m3.zip)")
-    for name in ("n_timesteps", "runs", "model_runs"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
 
     folder = train.run(
         train.build_parser().parse_args(

@@ -14,16 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.registration import env_constructor
+from compass_sb3.validation import positive_int
 from compass_sb3.zoo import ConfigError, algorithm, parse_override
 
 GIF_FRAME_MS = 250
+# Env keywords that the GIF and the metrics need; --render-target sets the third that --env-kwargs may not.
+ENJOY_ENV_KWARGS = {"render_mode": "rgb_array", "track_metrics": True}
 
 
 def find_model(args: argparse.Namespace) -> Path:
@@ -50,21 +52,20 @@ def write_gif(path: Path, frames: list[np.ndarray]) -> None:
     """Frames as an animated GIF, written atomically."""
     from PIL import Image
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     images = [Image.fromarray(frame) for frame in frames]
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".gif")
-    os.close(handle)
-    images[0].save(tmp, save_all=True, append_images=images[1:], duration=GIF_FRAME_MS, loop=0)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        images[0].save(tmp, save_all=True, append_images=images[1:], duration=GIF_FRAME_MS, loop=0)
 
 
 def run(args: argparse.Namespace) -> list[dict[str, float]]:
+    env_kwargs = parse_override(args.env_kwargs, "--env-kwargs")
+    reserved = sorted(set(env_kwargs) & {*ENJOY_ENV_KWARGS, "render_target"})
+    if reserved:
+        raise ConfigError(f"--env-kwargs: {reserved} are set by compass enjoy (the picture: --render-target)")
     model_path = find_model(args)
     model = algorithm(args.algo).load(model_path, device="cpu")
     output = args.output_folder or model_path.parent / "videos"
-    env_kwargs = parse_override(args.env_kwargs, "--env-kwargs")
-    env_fn = env_constructor(args.env, **env_kwargs, render_mode="rgb_array", track_metrics=True,
-                             render_target=args.render_target)  # fmt: skip
+    env_fn = env_constructor(args.env, **env_kwargs, **ENJOY_ENV_KWARGS, render_target=args.render_target)
     results = []
     for episode in range(args.n_episodes):
         seed = args.seed + episode
@@ -79,7 +80,7 @@ def run(args: argparse.Namespace) -> list[dict[str, float]]:
         metrics = {"seed": seed, "team_return": team_return, **next(iter(infos.values()))["episode_metrics"]}
         stem = output / f"{args.env}_seed{seed}"
         write_gif(stem.with_suffix(".gif"), frames)
-        stem.with_suffix(".json").write_text(json.dumps(metrics, indent=2))
+        write_text_atomic(stem.with_suffix(".json"), json.dumps(metrics, indent=2))
         summary = ", ".join(f"{key} {value:.3f}" for key, value in metrics.items() if key != "seed")
         print(f"episode {episode} (seed {seed}): {summary}")
         results.append(metrics)
@@ -97,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-i", "--trained-agent", type=Path, default=None, help="a model .zip (instead of -f)")
     parser.add_argument("--load-best", action="store_true", help="the best evaluated model, not the final one")
     parser.add_argument("--load-checkpoint", type=int, default=None, metavar="STEPS", help="a checkpoint")
-    parser.add_argument("-n", "--n-episodes", type=int, default=1, help="episodes")
+    parser.add_argument("-n", "--n-episodes", type=positive_int, default=1, help="episodes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled)")
     parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help="env keywords")

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from compass_sb3.files import atomic_path, write_text_atomic
+from compass_sb3.validation import positive_int
 from compass_sb3.zoo import parse_override
 
 LEARNED_METHODS = ("compass", "stamp_star", "no_presence", "no_spatial_attention", "no_temporal_attention")
@@ -480,15 +482,8 @@ def figure1(method: str, model_path: str | None, spec: RunSpec, path: Path) -> N
 
 
 def _save_figure(fig: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp)
-    os.replace(tmp, path)
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
 
 
 def model_digest(path: str | Path) -> str:
@@ -520,17 +515,17 @@ def check_folder_record(out: Path, env_kwargs: dict[str, Any], seed: int, models
         digest = model_digest(model_path)
         if record["models"].setdefault(method, digest) != digest:
             raise ValueError(f"{out} holds {method} runs of another model file than {model_path}; use another --out")
-    _write_text(path, json.dumps(record, sort_keys=True, indent=2) + "\n")
+    write_text_atomic(path, json.dumps(record, sort_keys=True, indent=2) + "\n")
 
 
 def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str, str]) -> None:
     rows = [row for row in read_results(args.out / "runs.csv") if row["method"] in methods]
     default_nodes, default_agents = args.default_setting
-    _write_text(
+    write_text_atomic(
         args.out / "table1.md", table1(rows, methods, args.nodes, args.agents, args.runs, default_nodes, args.std)
     )
-    _write_text(args.out / "table2.md", table2(rows, default_nodes, default_agents, args.runs, args.std))
-    _write_text(args.out / "comparison.md", comparison(rows, methods, default_nodes, default_agents))
+    write_text_atomic(args.out / "table2.md", table2(rows, default_nodes, default_agents, args.runs, args.std))
+    write_text_atomic(args.out / "comparison.md", comparison(rows, methods, default_nodes, default_agents))
     figure3(rows, methods, default_nodes, default_agents, args.out / "fig3_uncertainty.png")
     shown = next((m for m in ("compass", *methods) if m in methods), methods[0])
     extra = tuple(sorted(shared_env_kwargs(args).items()))
@@ -548,7 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--agents", nargs="+", type=int, default=[2, 3, 5], help="team sizes M")
     parser.add_argument("--targets", type=int, default=8, help="targets N")
     parser.add_argument("--budget", type=int, default=30, help="budget B")
-    parser.add_argument("--runs", type=int, default=10, help="runs per setting and method (tables)")
+    parser.add_argument("--runs", type=positive_int, default=10, help="runs per setting and method (tables)")
     parser.add_argument("--fig3-runs", type=int, default=20, help="runs at the default setting (Fig. 3)")
     parser.add_argument("--default-setting", nargs=2, type=int, default=[200, 3], metavar=("K", "M"),
                         help="the setting of Table II and the figures")  # fmt: skip
@@ -556,7 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="other env keywords for every setting, as in training (e.g. k_neighbors:6)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=100_000, help="seed of run 0 (run r uses seed + r)")
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes")
+    parser.add_argument("--workers", type=positive_int, default=2, help="worker processes")
     parser.add_argument("--std", action="store_true", help="tables show mean ± std")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -567,9 +562,6 @@ def main(argv: list[str] | None = None) -> None:
     try:
         shared_env_kwargs(args)
         models = parse_models(args.models)
-        for name in ("runs", "workers"):
-            if getattr(args, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
         if tuple(args.default_setting) not in {(k, m) for k in args.nodes for m in args.agents}:
             raise ValueError(f"--default-setting {args.default_setting} is not in --nodes x --agents")
         probe = plan_runs(args, list(HEURISTIC_METHODS[:1]))

@@ -34,6 +34,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapp
 from compass_sb3.buffers import TeamDictRolloutBuffer
 from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
+from compass_sb3.files import atomic_path
 from compass_sb3.policies import CompassPolicy, ObservationLayout
 from compass_sb3.validation import is_integer, is_real, require
 
@@ -192,13 +193,8 @@ class CompassPPO(PPO):
         path = pathlib.Path(path)
         if not path.suffix:
             path = path.with_suffix(".zip")  # as SB3 does
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.zip")
-        try:
+        with atomic_path(path) as tmp:
             super().save(tmp, exclude, include)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
 
     def _excluded_save_params(self) -> list[str]:
         # The last observations of 48 agents are megabytes of node tensors; SB3 resets the env when they are

@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.resources
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +27,9 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 from compass_sb3.curriculum import TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
+from compass_sb3.files import atomic_path
 from compass_sb3.registration import env_constructor
+from compass_sb3.validation import positive_int
 from compass_sb3.vec_env import make_vec_env
 from compass_sb3.zoo import ConfigError, Hyperparameters, algorithm, load_hyperparameters, parse_override
 
@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=-1, help="random seed (-1: drawn)")
     parser.add_argument("--eval-freq", type=int, default=25_000,
                         help="evaluate every this many agent steps (-1: never)")  # fmt: skip
-    parser.add_argument("--eval-episodes", type=int, default=5, help="team episodes per evaluation")
+    parser.add_argument("--eval-episodes", type=positive_int, default=5, help="team episodes per evaluation")
     parser.add_argument("--save-freq", type=int, default=-1, help="checkpoint every this many agent steps (-1: never)")
     parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help="env keywords")
     parser.add_argument("-params", "--hyperparams", nargs="+", default=None, metavar="KEY:VALUE",
@@ -63,11 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--verbose", type=int, default=1, help="verbosity (0, 1, 2)")
     parser.add_argument("-optimize", "--optimize-hyperparameters", action="store_true",
                         help="tune hyperparameters with Optuna instead of training")  # fmt: skip
-    parser.add_argument("--n-trials", type=int, default=10, help="Optuna trials")
-    parser.add_argument("--n-jobs", type=int, default=1, help="Optuna trials run in parallel")
+    parser.add_argument("--n-trials", type=positive_int, default=10, help="Optuna trials")
+    parser.add_argument("--n-jobs", type=positive_int, default=1, help="Optuna trials run in parallel")
     parser.add_argument("--sampler", choices=("random", "tpe"), default="tpe", help="Optuna sampler")
     parser.add_argument("--pruner", choices=("halving", "median", "none"), default="median", help="Optuna pruner")
-    parser.add_argument("--n-evaluations", type=int, default=2, help="evaluations per trial (pruning points)")
+    parser.add_argument("--n-evaluations", type=positive_int, default=2, help="evaluations per trial (pruning points)")
     parser.add_argument("--storage", default=None, help="Optuna storage URL, e.g. sqlite:///study.db")
     parser.add_argument("--study-name", default=None, help="Optuna study name")
     return parser
@@ -82,11 +82,8 @@ def next_experiment_folder(log_folder: Path, algo: str, env_id: str) -> Path:
 
 def write_yaml(path: Path, data: Any) -> None:
     """Write YAML atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".yml")
-    with os.fdopen(handle, "w") as stream:
+    with atomic_path(path) as tmp, tmp.open("w") as stream:
         yaml.safe_dump(data, stream, sort_keys=False)
-    os.replace(tmp, path)
 
 
 def plain_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -128,7 +125,7 @@ class BeliefImageCallback(BaseCallback):
 
     def __init__(self, env_id: str, env_kwargs: dict[str, Any], seed: int) -> None:
         super().__init__()
-        self.env_fn = env_constructor(env_id, **env_kwargs, render_mode="rgb_array")
+        self.env_fn = env_constructor(env_id, **{**env_kwargs, "render_mode": "rgb_array"})
         self.seed = seed
 
     def _on_step(self) -> bool:
@@ -225,6 +222,9 @@ def run(args: argparse.Namespace) -> Path:
     finally:
         model.save(save_path / f"{args.env}.zip")
         vec_env.close()
+        for callback in callbacks.callbacks:
+            if isinstance(callback, EvalCallback):
+                callback.eval_env.close()
     return save_path
 
 

@@ -15,15 +15,26 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
 
+from compass_sb3.files import atomic_path
 from compass_sb3.zoo import Hyperparameters, algorithm, format_policy_kwargs, parse_block
+
+# d_model values tried, and the heads used when the block names none (CompassPolicy's default).
+D_MODEL_CHOICES = (32, 64, 128)
+DEFAULT_N_HEADS = 4
+# The median pruner compares a trial with the others only after this many trials and evaluations (Optuna's
+# defaults are 5 and 0; these suit studies of 10-20 short trials with --n-evaluations 2).
+MEDIAN_PRUNER_STARTUP_TRIALS = 2
+MEDIAN_PRUNER_WARMUP_EVALUATIONS = 1
 
 
 def sample_compass_ppo_params(trial: Any, n_agents: int, policy_kwargs: dict[str, Any]) -> dict[str, Any]:
     """The search space: PPO's usual knobs and the network's size (batch sizes stay multiples of M).
 
-    The block's other policy keywords (an ablation's switch, say) are kept.
+    The block's other policy keywords (an ablation's switch, say) and its ``n_heads`` are kept; ``d_model`` is
+    tried among the values of :data:`D_MODEL_CHOICES` that ``n_heads`` divides.
     """
-    d_model = trial.suggest_categorical("d_model", [32, 64, 128])
+    n_heads = policy_kwargs.get("n_heads", DEFAULT_N_HEADS)
+    d_model = trial.suggest_categorical("d_model", [d for d in D_MODEL_CHOICES if d % n_heads == 0])
     return {
         "learning_rate": trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True),
         "n_epochs": trial.suggest_int("n_epochs", 2, 6),
@@ -31,7 +42,7 @@ def sample_compass_ppo_params(trial: Any, n_agents: int, policy_kwargs: dict[str
         "ent_coef": trial.suggest_float("ent_coef", 1e-4, 5e-2, log=True),
         "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
         "gae_lambda": trial.suggest_categorical("gae_lambda", [0.9, 0.95, 0.98]),
-        "policy_kwargs": format_policy_kwargs({**policy_kwargs, "d_model": d_model, "n_heads": 4}),
+        "policy_kwargs": format_policy_kwargs({**policy_kwargs, "d_model": d_model, "n_heads": n_heads}),
     }
 
 
@@ -56,9 +67,9 @@ class TrialEvalCallback(EvalCallback):
 
 
 def write_trials_csv(path: Path, trials: list[Any]) -> None:
-    """One row per trial: number, state, value and the sampled parameters."""
+    """One row per trial: number, state, value and the sampled parameters (written atomically)."""
     names = sorted({name for trial in trials for name in trial.params})
-    with path.open("w", newline="") as stream:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as stream:
         writer = csv.writer(stream)
         writer.writerow(["number", "state", "value", *names])
         for trial in trials:
@@ -77,25 +88,28 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
     sampler = {"random": optuna.samplers.RandomSampler, "tpe": optuna.samplers.TPESampler}[args.sampler](seed=seed)
     pruner = {
         "halving": optuna.pruners.SuccessiveHalvingPruner(),
-        "median": optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=1),
+        "median": optuna.pruners.MedianPruner(
+            n_startup_trials=MEDIAN_PRUNER_STARTUP_TRIALS, n_warmup_steps=MEDIAN_PRUNER_WARMUP_EVALUATIONS
+        ),
         "none": optuna.pruners.NopPruner(),
     }[args.pruner]
 
     def objective(trial: Any) -> float:
-        vec_env = build_vec_env(config, config.n_envs, seed + trial.number)
-        n_agents = vec_env.num_envs // config.n_envs
-        sampled = sample_compass_ppo_params(trial, n_agents, config.algo_kwargs.get("policy_kwargs", {}))
-        block = {**config.raw, **sampled}
-        trial_config = parse_block(block, config.env_id, algo, f"trial {trial.number}")
-        trial.set_user_attr("block", {k: v for k, v in block.items() if k != "n_timesteps"})
-        model = algo(trial_config.policy, vec_env, seed=seed + trial.number, verbose=0, **trial_config.algo_kwargs)
+        vec_env = build_vec_env(config, config.n_envs, seed + trial.number, args.num_cpus)
         eval_env = build_eval_env(config, seed + EVAL_SEED_OFFSET)
-        eval_freq = max(n_timesteps // args.n_evaluations // vec_env.num_envs, 1)
-        callback = TrialEvalCallback(eval_env, trial, args.eval_episodes * eval_env.num_envs, eval_freq)
         try:
-            model.learn(n_timesteps, callback=callback)
-        except (AssertionError, ValueError, FloatingPointError) as error:  # a diverged trial
-            raise optuna.TrialPruned(str(error)) from error
+            n_agents = vec_env.num_envs // config.n_envs
+            sampled = sample_compass_ppo_params(trial, n_agents, config.algo_kwargs.get("policy_kwargs", {}))
+            block = {**config.raw, **sampled}
+            trial_config = parse_block(block, config.env_id, algo, f"trial {trial.number}")
+            trial.set_user_attr("block", {k: v for k, v in block.items() if k != "n_timesteps"})
+            model = algo(trial_config.policy, vec_env, seed=seed + trial.number, verbose=0, **trial_config.algo_kwargs)
+            eval_freq = max(n_timesteps // args.n_evaluations // vec_env.num_envs, 1)
+            callback = TrialEvalCallback(eval_env, trial, args.eval_episodes * eval_env.num_envs, eval_freq)
+            try:
+                model.learn(n_timesteps, callback=callback)
+            except (AssertionError, ValueError, FloatingPointError) as error:  # a diverged trial
+                raise optuna.TrialPruned(str(error)) from error
         finally:
             vec_env.close()
             eval_env.close()

@@ -1,4 +1,4 @@
-"""Checks of keyword values, shared by the env, the vec env, the policy, CompassPPO and the zoo loader.
+"""Checks of keyword and command-line values, shared by the env, the vec env, the policy, CompassPPO and the zoo loader.
 
 ``bool`` is a subclass of ``int`` in Python, so ``isinstance(True, int)`` holds; a flag passed where a count or a
 weight is meant is a mistake, and none of these predicates accept one.
@@ -6,6 +6,7 @@ weight is meant is a mistake, and none of these predicates accept one.
 
 from __future__ import annotations
 
+import argparse
 from typing import Any
 
 import numpy as np
@@ -26,3 +27,14 @@ def require(name: str, value: Any, ok: bool, allowed: str) -> None:
     """Raise ``ValueError("<name> must be <allowed>, got <value>")`` unless ``ok``."""
     if not ok:
         raise ValueError(f"{name} must be {allowed}, got {value!r}")
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type``: an integer >= 1 (argparse then names the flag in its error message)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value

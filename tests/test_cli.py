@@ -249,6 +249,18 @@ def test_overrides_without_a_colon_are_refused(tmp_path, flag):
     assert not (tmp_path / "logs").exists()
 
 
+@pytest.mark.parametrize(
+    "main, flag",
+    [(train_main, "--eval-episodes"), (train_main, "--n-trials"), (train_main, "--n-jobs"),
+     (train_main, "--n-evaluations"), (enjoy_main, "-n/--n-episodes"), (demo.main, "-n/--n-timesteps"),
+     (demo.main, "--runs"), (demo.main, "--model-runs")],
+)  # fmt: skip
+def test_counts_below_one_are_refused_by_the_parser(main, flag, capsys):
+    with pytest.raises(SystemExit) as error:
+        main([flag.split("/")[0], "0"])
+    assert error.value.code == 2 and f"argument {flag}: must be an integer >= 1, got 0" in capsys.readouterr().err
+
+
 def test_unknown_env_id_and_unknown_override_key(tmp_path):
     message = system_exit_message(train_args(tmp_path) + ["--env", "Nope-v0"])
     assert message.startswith(f"compass train: error: {COMPASS_YML}: no block for env id 'Nope-v0'; blocks: [")
@@ -334,6 +346,8 @@ def test_enjoy_errors_name_what_is_missing(two_experiments, tmp_path):
     assert message == f"compass enjoy: error: no experiment of PersistentMonitoring-v0 under {root}"
     message = system_exit_message(["--env", TINY, "-i", str(tmp_path / "gone.zip")], enjoy_main)
     assert message == f"compass enjoy: error: -i: no such model file {tmp_path / 'gone.zip'}"
+    message = system_exit_message(["--env", TINY, "-f", logs, "--env-kwargs", "render_target:1"], enjoy_main)
+    assert message.startswith("compass enjoy: error: --env-kwargs: ['render_target'] are set by compass enjoy")
 
 
 # ----------------------------------------------------------------------------------------- compass

@@ -304,11 +304,10 @@ def bad_models(tmp_path_factory) -> dict[str, str]:
         (["--methods", "random", "--budget", "0"], "budget must be"),
         (["--methods", "random", "--default-setting", "50", "2"], "--default-setting \\[50, 2\\] is not in"),
         (["--methods", "compass"], "no method to evaluate"),
-        (["--methods", "random", "--workers", "0"], "--workers"),
     ],
     ids=["unknown-method", "models-not-learned", "models-no-equals", "models-missing-file", "models-other-targets",
          "models-not-compass", "models-corrupt", "agents-over-nodes", "budget-zero", "default-setting-off-grid",
-         "nothing-to-run", "workers-zero"],
+         "nothing-to-run"],
 )  # fmt: skip
 def test_bad_input_fails_before_any_run(extra, message, models, bad_models, tmp_path):
     paths = {**models, **bad_models}
@@ -321,6 +320,14 @@ def test_bad_input_fails_before_any_run(extra, message, models, bad_models, tmp_
     assert text.startswith("compass eval: error: ")
     assert re.search(message, text), text
     assert not (tmp_path / "out" / "runs.csv").exists()
+
+
+@pytest.mark.parametrize("flag", ["--runs", "--workers"])
+def test_counts_below_one_are_refused_by_the_parser(flag, tmp_path, capsys):
+    with pytest.raises(SystemExit) as failure:
+        ev.main([*SMALL, flag, "0", "--out", str(tmp_path / "out")])
+    assert failure.value.code == 2 and f"argument {flag}: must be an integer >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 # ---------------------------------------------------------------------------------------------- tables

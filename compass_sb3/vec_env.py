@@ -3,7 +3,7 @@
 Each env copy becomes ``M`` SB3 "envs", one per agent: agent ``j`` of env copy ``e`` sits at index ``e * M + j``.
 The copies are stepped by SuperSuit's ``MarkovVectorEnv`` (agents to vector) inside ``ConcatVecEnv`` (one process)
 or ``ProcConcatVec`` (``num_cpus`` worker processes). :class:`CompassVecEnv` is the thin SB3 adapter on top, and it
-fixes what SuperSuit 3.11's own ``concat_vec_envs_v1`` + ``SB3VecEnvWrapper`` get wrong (SPEC section 5):
+fixes what SuperSuit 3.11's own ``concat_vec_envs_v1`` + ``SB3VecEnvWrapper`` get wrong (docs/design_notes.md):
 
 - **distinct copies**: SuperSuit cloudpickles one env instance; here every copy is built by its own constructor.
 - **distinct seeds**: ``seed(s)`` makes the next ``reset()`` seed copy ``e`` with ``s + e`` (SB3's convention), with
@@ -95,7 +95,7 @@ class _CopyFactory:
 
     def __call__(self) -> _SeededMarkovVectorEnv:
         if self.single_thread:
-            # Worker processes share the cores; several BLAS threads each only stall one another (SPEC section 5).
+            # Worker processes share the cores; several BLAS threads each only stall one another (docs/design_notes.md).
             # Only BLAS: touching OpenMP (torch's) in a forked child can deadlock.
             from threadpoolctl import threadpool_limits
 

@@ -10,7 +10,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, shortest_path
 from scipy.spatial import cKDTree
 
-# Number of Laplacian eigenvectors in the positional encoding (SPEC section 3, the authors' code).
+# Number of Laplacian eigenvectors in the positional encoding (the authors' code; docs/design_notes.md).
 LAPLACIAN_ENCODING_DIM = 32
 # Resampling gives up after this many graphs that are disconnected or have too high a degree. With K >= 30 and
 # k = 10 fewer than a quarter of the graphs are rejected (measured), so reaching this bound means bad parameters.

@@ -1,4 +1,4 @@
-"""The paper's evaluation metrics on a 40 x 40 grid (SPEC section 3, the authors' code).
+"""The paper's evaluation metrics on a 40 x 40 grid (the authors' code; docs/design_notes.md).
 
 The ground truth of a target is an isotropic Gaussian bump of width ``GROUND_TRUTH_SIGMA`` at its true position,
 with peak 1 so that it lives on the scale of the GP's presence mean.

@@ -104,7 +104,7 @@ from compass_sb3.validation import is_integer, is_real, require
 
 # The paper's reward weights at the end of its curriculum (rho = 1): alpha_info, alpha_cov, alpha_path.
 PAPER_FINAL_REWARD_WEIGHTS = (1.5, 0.4, 0.1)
-# The window keeps rows younger than this many temporal length scales (SPEC: about two, as the authors' code).
+# The window keeps rows younger than this many temporal length scales (the authors' code: docs/design_notes.md).
 WINDOW_LENGTH_SCALES = 2.0
 # Shortest-path distances to the nearest agent are clipped here (about the side of the square).
 AGENT_DISTANCE_CLIP = 1.0

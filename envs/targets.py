@@ -4,7 +4,7 @@ Each target follows a Catmull-Rom spline through random waypoints (uniform in ``
 1 - WAYPOINT_MARGIN]^2``), traversed at constant speed along its arc length. The route is C1-smooth (no jumps in
 heading), differs per target and per seed, and is known in closed form at every time, which the metrics and the
 centralized critic use. The authors' code uses a TSP tour through random waypoints; any smooth seeded route at the
-right speed serves the task (SPEC section 3).
+right speed serves the task (docs/design_notes.md).
 """
 
 from __future__ import annotations

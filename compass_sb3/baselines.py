@@ -201,7 +201,6 @@ class AuctionPolicy(TeamPolicy):
         goals: dict[str, int] = {}
         taken_targets: set[int] = set()
         taken_nodes: set[int] = set()
-        bids = bids.copy()
         while len(goals) < len(agents) and len(taken_targets) < n_targets:
             m, j = np.unravel_index(np.argmax(bids), bids.shape)
             goal = int(goal_of_target[j])

@@ -20,6 +20,7 @@ import numpy as np
 
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.registration import env_constructor
+from compass_sb3.train import experiment_folders
 from compass_sb3.validation import positive_int
 from compass_sb3.zoo import ConfigError, algorithm, parse_override
 
@@ -35,8 +36,7 @@ def find_model(args: argparse.Namespace) -> Path:
             raise ConfigError(f"-i: no such model file {args.trained_agent}")
         return args.trained_agent
     root = args.log_folder / args.algo
-    runs = sorted((p for p in root.glob(f"{args.env}_*") if p.name.rsplit("_", 1)[1].isdigit()),
-                  key=lambda p: int(p.name.rsplit("_", 1)[1]))  # fmt: skip
+    runs = experiment_folders(args.log_folder, args.algo, args.env)
     if not runs:
         raise ConfigError(f"no experiment of {args.env} under {root}")
     folder = runs[-1] if args.exp_id == 0 else root / f"{args.env}_{args.exp_id}"

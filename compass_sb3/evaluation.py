@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.validation import positive_int
 from compass_sb3.zoo import parse_override
@@ -74,7 +75,6 @@ RESULT_COLUMNS = (
     "avg_unc", "jsd", "rmse", "min_visits", "avg_visits", "team_return", "inference_ms", "unc_over_time",
 )  # fmt: skip
 KEY_COLUMNS = ("method", "n_nodes", "n_agents", "n_targets", "budget", "run")
-EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # What a folder's runs were made with besides their keys (see check_folder_record).
 FOLDER_RECORD = "evaluation.json"
 
@@ -250,6 +250,8 @@ def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpe
     envs = {repr(s.env_kwargs()): persistent_monitoring_v0.parallel_env(**s.env_kwargs()) for s in settings}
     # (building each setting's env raised ValueError naming any impossible keyword)
     n_slots = {env.history // env.pool_stride for env in envs.values()}
+    for env in envs.values():
+        env.close()
     runnable = []
     for method in methods:
         if method in HEURISTIC_METHODS:
@@ -527,7 +529,7 @@ def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str
     write_text_atomic(args.out / "table2.md", table2(rows, default_nodes, default_agents, args.runs, args.std))
     write_text_atomic(args.out / "comparison.md", comparison(rows, methods, default_nodes, default_agents))
     figure3(rows, methods, default_nodes, default_agents, args.out / "fig3_uncertainty.png")
-    shown = next((m for m in ("compass", *methods) if m in methods), methods[0])
+    shown = "compass" if "compass" in methods else methods[0]
     extra = tuple(sorted(shared_env_kwargs(args).items()))
     spec = RunSpec(shown, default_nodes, default_agents, args.targets, args.budget, 0, args.seed, extra)
     figure1(shown, models.get(shown), spec, args.out / "fig1_episode.png")

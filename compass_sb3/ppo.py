@@ -33,12 +33,11 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapp
 
 from compass_sb3.buffers import TeamDictRolloutBuffer
 from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWrapper
-from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
+from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
 from compass_sb3.policies import CompassPolicy, ObservationLayout
 from compass_sb3.validation import is_integer, is_real, require
 
-METRIC_KEYS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # Team episodes whose statistics are averaged in the logs (SB3's ep_info_buffer keeps 100 too).
 STATS_WINDOW = 100
 
@@ -235,7 +234,7 @@ class CompassPPO(PPO):
             self.logger.record("compass/team_return", safe_mean([e["return"] for e in episodes]))
             for name in REWARD_TERMS:
                 self.logger.record(f"compass/{name}", safe_mean([e[name] for e in episodes]))
-            for name in METRIC_KEYS:
+            for name in EPISODE_METRICS:
                 values = [e[name] for e in episodes if name in e]
                 if values:
                     self.logger.record(f"compass/{name}", safe_mean(values))

@@ -37,7 +37,6 @@ def env_constructor(env_id: str, **env_kwargs: Any) -> Callable[[], Any]:
     """A constructor of the ParallelEnv registered as ``env_id``, its registered keywords updated by ``env_kwargs``."""
     register_envs()
     if env_id not in gymnasium.registry:
-        known = sorted(name for name in gymnasium.registry if name in ENV_IDS)
-        raise ValueError(f"unknown env id {env_id!r}; compass_sb3 registers {known}")
+        raise ValueError(f"unknown env id {env_id!r}; compass_sb3 registers {sorted(ENV_IDS)}")
     spec = gymnasium.spec(env_id)
     return functools.partial(load_env_creator(spec.entry_point), **{**spec.kwargs, **env_kwargs})

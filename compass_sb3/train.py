@@ -33,10 +33,10 @@ from compass_sb3.validation import positive_int
 from compass_sb3.vec_env import make_vec_env
 from compass_sb3.zoo import ConfigError, Hyperparameters, algorithm, load_hyperparameters, parse_override
 
-# The packaged copy of zoo_configs/compass.yml (envs/, policies/ and zoo_configs/ install inside compass_sb3).
 # Evaluation episodes and the belief picture use seeds this far from the training seed (whose copies use seed + e).
 EVAL_SEED_OFFSET = 10_000
 IMAGE_SEED_OFFSET = 20_000
+# The packaged copy of zoo_configs/compass.yml (envs/, policies/ and zoo_configs/ install inside compass_sb3).
 DEFAULT_CONFIG = Path(str(importlib.resources.files("compass_sb3.zoo_configs") / "compass.yml"))
 
 
@@ -73,11 +73,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def experiment_folders(log_folder: Path, algo: str, env_id: str) -> list[Path]:
+    """The experiment folders ``<log_folder>/<algo>/<env_id>_<n>`` that exist, by ``n`` (the zoo's layout)."""
+    runs = [p for p in (log_folder / algo).glob(f"{env_id}_*") if p.name.rsplit("_", 1)[1].isdigit()]
+    return sorted(runs, key=lambda p: int(p.name.rsplit("_", 1)[1]))
+
+
 def next_experiment_folder(log_folder: Path, algo: str, env_id: str) -> Path:
-    """``<log_folder>/<algo>/<env_id>_<n>`` with the next free ``n`` (the zoo's layout)."""
-    root = log_folder / algo
-    taken = [int(p.name.rsplit("_", 1)[1]) for p in root.glob(f"{env_id}_*") if p.name.rsplit("_", 1)[1].isdigit()]
-    return root / f"{env_id}_{max(taken, default=0) + 1}"
+    """``<log_folder>/<algo>/<env_id>_<n>`` with the next free ``n``."""
+    runs = experiment_folders(log_folder, algo, env_id)
+    n = int(runs[-1].name.rsplit("_", 1)[1]) + 1 if runs else 1
+    return log_folder / algo / f"{env_id}_{n}"
 
 
 def write_yaml(path: Path, data: Any) -> None:

@@ -112,6 +112,8 @@ GP_JITTER = 1e-6
 DETECTION_POSITIONS = ("target", "agent")
 # Where the information gain is measured: over the graph's nodes (paper) or at the targets' true positions (ours).
 INFO_GAIN_SITES = ("nodes", "targets")
+# The paper's metrics in info["episode_metrics"] (which also holds "metric_steps", the steps they average over).
+EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # Node indices travel as int16 in the per-node neighbour table of the observation.
 MAX_NODES = np.iinfo(np.int16).max
 OBS_DTYPES = {"float16": np.float16, "float32": np.float32}

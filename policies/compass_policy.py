@@ -87,6 +87,11 @@ class CompassPolicy(ActorCriticPolicy):
         require("ff_dim", ff_dim, ff_dim is None or (is_integer(ff_dim) and ff_dim >= 1), "None or an integer >= 1")
         if use_sde:
             raise ValueError("use_sde must be False: CompassPolicy acts in a discrete action space")
+        switches = {"presence": presence, "spatial_attention": spatial_attention,
+                    "temporal_attention": temporal_attention, "share_parameters": share_parameters,
+                    "centralized_critic": centralized_critic}  # fmt: skip
+        for name, value in switches.items():
+            require(name, value, isinstance(value, bool), "True or False")
         self.d_model = d_model
         self.n_heads = n_heads
         self.n_layers = n_layers

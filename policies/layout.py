@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from gymnasium import spaces
 
 # Width of the Laplacian encoding in ``node_graph`` (coordinates 2, encoding 32, distance to the nearest agent 1).
+# The env's envs/graph.py value, repeated so that the policy does not import the simulator (a test keeps them equal).
 LAPLACIAN_ENCODING_DIM = 32
 NODE_GRAPH_FEATURES = 2 + LAPLACIAN_ENCODING_DIM + 1
 REQUIRED_KEYS = (

@@ -145,6 +145,7 @@ def test_layout_errors_name_what_is_wrong(vec_env):
         (dict(d_model=30, n_heads=4), "divisible"),
         (dict(d_model=0), "d_model"),
         (dict(n_layers=True), "n_layers"),
+        (dict(presence="False"), "presence must be True or False"),
         (dict(n_layers=0), "n_layers"),
         (dict(ff_dim=-1), "ff_dim"),
         (dict(use_sde=True), "use_sde"),

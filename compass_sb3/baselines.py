@@ -49,6 +49,7 @@ class ObservedGraph:
 
     @classmethod
     def from_observation(cls, obs: dict[str, np.ndarray]) -> ObservedGraph:
+        """The graph of one agent's observation (``node_graph`` coordinates, ``graph_neighbors``)."""
         positions = obs["node_graph"][:, :2].astype(np.float64)
         neighbors = obs["graph_neighbors"].astype(np.int64)
         own = np.arange(len(positions))[:, None]
@@ -75,6 +76,7 @@ class TeamPolicy:
         """Start an episode (the default keeps nothing)."""
 
     def act(self, observations: Observations) -> dict[str, int]:
+        """One action index per agent (into its ``neighbors`` row) for this step's observations."""
         raise NotImplementedError
 
 
@@ -93,10 +95,12 @@ class RandomPolicy(TeamPolicy):
         return np.random.default_rng(None if seed is None else [seed, RANDOM_POLICY_STREAM])
 
     def reset(self, observations: Observations, seed: int | None = None) -> None:
+        """Restart the random stream from ``seed`` (None: keep the current one)."""
         if seed is not None:
             self.rng = self._generator(seed)
 
     def act(self, observations: Observations) -> dict[str, int]:
+        """A uniform draw among each agent's valid moves."""
         return {agent: int(self.rng.choice(np.flatnonzero(obs["action_mask"]))) for agent, obs in observations.items()}
 
 
@@ -132,6 +136,7 @@ class CoveragePolicy(TeamPolicy):
     """Lawnmower coverage: agent m sweeps segment m of one global tour back and forth (blind to the belief)."""
 
     def reset(self, observations: Observations, seed: int | None = None) -> None:
+        """Build the tour of the episode's graph and give each agent the segment it reaches fastest."""
         agents = list(observations)
         first = observations[agents[0]]
         self.graph = ObservedGraph.from_observation(first)
@@ -165,6 +170,7 @@ class CoveragePolicy(TeamPolicy):
         return int(self.segments[agent][self.position[agent]])
 
     def act(self, observations: Observations) -> dict[str, int]:
+        """One hop of each agent towards its next waypoint on its segment."""
         actions = {}
         for agent, obs in observations.items():
             node = int(obs["agent_node"][0])
@@ -180,6 +186,7 @@ class AuctionPolicy(TeamPolicy):
     """Greedy auction of targets (by belief and uncertainty) to agents (by path distance); one hop per step."""
 
     def reset(self, observations: Observations, seed: int | None = None) -> None:
+        """Read the episode's graph; no goals yet."""
         self.graph = ObservedGraph.from_observation(next(iter(observations.values())))
         self.goals: dict[str, int] = {}
 
@@ -226,6 +233,7 @@ class AuctionPolicy(TeamPolicy):
         return goals
 
     def act(self, observations: Observations) -> dict[str, int]:
+        """Auction the goals again, then one hop of each agent towards its goal."""
         self.goals = self.assign(observations)
         actions = {}
         for agent, obs in observations.items():

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 REWARD_TERMS = ("info_gain", "coverage_penalty", "path_penalty")
 # R = alpha_info * IG - alpha_cov * CP - alpha_path * PP.
@@ -58,9 +58,11 @@ class TeamRewardWrapper(VecEnvWrapper):
         self._lengths = np.zeros(n_copies, dtype=np.int64)
 
     def set_weights(self, weights: tuple[float, float, float]) -> None:
+        """The reward weights (w_info, w_cov, w_path) of the following steps."""
         self.weights = np.asarray(weights, dtype=np.float64)
 
-    def reset(self):
+    def reset(self) -> VecEnvObs:
+        """Reset the envs and the team-episode statistics."""
         self._returns[:] = 0.0
         self._terms[:] = 0.0
         self._lengths[:] = 0

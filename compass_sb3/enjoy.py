@@ -58,6 +58,7 @@ def write_gif(path: Path, frames: list[np.ndarray]) -> None:
 
 
 def run(args: argparse.Namespace) -> list[dict[str, float]]:
+    """Play ``-n`` episodes of the selected model, writing a GIF and a metrics JSON each; returns the metrics."""
     env_kwargs = parse_override(args.env_kwargs, "--env-kwargs")
     reserved = sorted(set(env_kwargs) & {*ENJOY_ENV_KWARGS, "render_target"})
     if reserved:

@@ -28,7 +28,7 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,6 +36,9 @@ from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.validation import positive_int
 from compass_sb3.zoo import parse_override
+
+if TYPE_CHECKING:
+    from compass_sb3.baselines import TeamPolicy
 
 LEARNED_METHODS = ("compass", "stamp_star", "no_presence", "no_spatial_attention", "no_temporal_attention")
 HEURISTIC_METHODS = ("auction", "coverage", "random")
@@ -93,9 +96,11 @@ class RunSpec:
     extra_env_kwargs: tuple[tuple[str, Any], ...] = ()
 
     def key(self) -> tuple:
+        """The run's identity in ``runs.csv`` (the columns of ``KEY_COLUMNS``)."""
         return (self.method, self.n_nodes, self.n_agents, self.n_targets, self.budget, self.run)
 
     def env_kwargs(self) -> dict[str, Any]:
+        """The keywords of the run's env: the shared ``--env-kwargs`` and the setting's size."""
         size = dict(n_nodes=self.n_nodes, n_agents=self.n_agents, n_targets=self.n_targets, budget=self.budget)
         return {**dict(self.extra_env_kwargs), **size}
 
@@ -111,7 +116,7 @@ def _load_model(path: str):
     return CompassPPO.load(path, device="cpu")
 
 
-def make_team_policy(method: str, model_path: str | None):
+def make_team_policy(method: str, model_path: str | None) -> TeamPolicy:
     """The method as an object with ``reset(observations, seed)`` and ``act(observations)``."""
     from compass_sb3.baselines import HEURISTICS, TeamPolicy
 
@@ -225,6 +230,7 @@ def append_row(path: Path, row: dict[str, Any], columns: tuple[str, ...]) -> Non
 
 # ----------------------------------------------------------------------------------------------- checks
 def parse_models(pairs: list[str] | None) -> dict[str, str]:
+    """``--models METHOD=PATH ...`` as a dict; a method that is not a learned one is refused."""
     models = {}
     for pair in pairs or []:
         method, sep, path = pair.partition("=")
@@ -296,6 +302,7 @@ def shared_env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def plan_runs(args: argparse.Namespace, methods: list[str]) -> list[RunSpec]:
+    """Every run of the flags: settings x runs x methods (more runs at the default setting for Fig. 3)."""
     default = (args.default_setting[0], args.default_setting[1])
     extra = tuple(sorted(shared_env_kwargs(args).items()))
     specs = []
@@ -521,6 +528,7 @@ def check_folder_record(out: Path, env_kwargs: dict[str, Any], seed: int, models
 
 
 def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str, str]) -> None:
+    """Tables, comparison and figures from the folder's ``runs.csv`` (the runs of ``methods`` only)."""
     rows = [row for row in read_results(args.out / "runs.csv") if row["method"] in methods]
     default_nodes, default_agents = args.default_setting
     write_text_atomic(

@@ -20,6 +20,7 @@ import io
 import os
 import pathlib
 from collections import deque
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -185,7 +186,12 @@ class CompassPPO(PPO):
             env = self._wrap_team_env(env)
         super().set_env(env, force_reset=force_reset)
 
-    def save(self, path: str | os.PathLike | io.BufferedIOBase, exclude=None, include=None) -> None:
+    def save(
+        self,
+        path: str | os.PathLike | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
         """SB3's ``save``, atomic for paths: a crash mid-save leaves the previous file, never half of a new one."""
         if not isinstance(path, (str, os.PathLike)):
             return super().save(path, exclude, include)

@@ -162,7 +162,9 @@ class HParamsCallback(BaseCallback):
         return True
 
 
-def make_callbacks(args: argparse.Namespace, config: Hyperparameters, save_path: Path, num_envs: int, seed: int):
+def make_callbacks(
+    args: argparse.Namespace, config: Hyperparameters, save_path: Path, num_envs: int, seed: int
+) -> CallbackList:
     """Checkpoints, evaluation (best model and belief image), HParams and the config's own callbacks."""
     callbacks: list[BaseCallback] = [HParamsCallback({"env_id": config.env_id, **config.raw}), *config.callbacks]
     if args.save_freq > 0:

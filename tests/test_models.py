@@ -1,4 +1,4 @@
-"""The shipped model (``models/``): it loads, matches its model card's setting, and monitors better than Random."""
+"""The shipped models (``models/``): they load, match their model cards, and COMPASS monitors better than Random."""
 
 from pathlib import Path
 
@@ -12,20 +12,20 @@ from compass_sb3.registration import PAPER_SETTING
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = MODELS / "compass_k200_m3.zip"
+# Every trained model of the model cards and the method whose architecture switches it must have.
+TRAINED_MODELS = {"compass_k200_m3.zip": "compass", "no_presence_k200_m3.zip": "no_presence"}
 # The model card's training length (models/README.md) and the size bound of the issue that asked for it.
 TRAINED_AGENT_STEPS = 1_000_000
 MAX_MODEL_BYTES = 10 * 2**20
 
 
-@pytest.fixture(scope="module")
-def model():
-    return CompassPPO.load(SHIPPED, device="cpu")
-
-
-def test_the_shipped_model_is_small_and_is_the_full_compass_architecture(model):
-    assert SHIPPED.stat().st_size < MAX_MODEL_BYTES
+@pytest.mark.parametrize("name, method", TRAINED_MODELS.items())
+def test_each_shipped_model_is_small_fully_trained_and_has_its_methods_architecture(name, method):
+    path = MODELS / name
+    model = CompassPPO.load(path, device="cpu")
+    assert path.stat().st_size < MAX_MODEL_BYTES
     assert model.num_timesteps >= TRAINED_AGENT_STEPS
-    switches = evaluation.METHOD_SWITCHES["compass"]
+    switches = evaluation.METHOD_SWITCHES[method]
     assert {key: model.policy_kwargs.get(key, True) for key in switches} == switches
     env = persistent_monitoring_v0.parallel_env(**PAPER_SETTING)
     assert model.observation_space == env.observation_space("agent_0")

@@ -76,13 +76,17 @@ def build_parser() -> argparse.ArgumentParser:
 def experiment_folders(log_folder: Path, algo: str, env_id: str) -> list[Path]:
     """The experiment folders ``<log_folder>/<algo>/<env_id>_<n>`` that exist, by ``n`` (the zoo's layout)."""
     runs = [p for p in (log_folder / algo).glob(f"{env_id}_*") if p.name.rsplit("_", 1)[1].isdigit()]
-    return sorted(runs, key=lambda p: int(p.name.rsplit("_", 1)[1]))
+    return sorted(runs, key=_experiment_number)
+
+
+def _experiment_number(folder: Path) -> int:
+    return int(folder.name.rsplit("_", 1)[1])
 
 
 def next_experiment_folder(log_folder: Path, algo: str, env_id: str) -> Path:
     """``<log_folder>/<algo>/<env_id>_<n>`` with the next free ``n``."""
     runs = experiment_folders(log_folder, algo, env_id)
-    n = int(runs[-1].name.rsplit("_", 1)[1]) + 1 if runs else 1
+    n = _experiment_number(runs[-1]) + 1 if runs else 1
     return log_folder / algo / f"{env_id}_{n}"
 
 

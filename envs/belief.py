@@ -205,8 +205,11 @@ class TargetBeliefs:
 
     def predict(self, xy: np.ndarray, t: float, return_var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Posterior mean and variance of every target at points ``xy`` (Q, 2) at time ``t``."""
-        sq_dist = ((self.rows[:, None, :2] - np.asarray(xy, dtype=float)[None, :, :]) ** 2).sum(-1)
-        return self.predict_from_cross(self.cross_covariance(sq_dist, [t]), return_var)
+        return self.predict_from_cross(self.cross_covariance(self._sq_dist_to_points(xy), [t]), return_var)
+
+    def _sq_dist_to_points(self, xy: np.ndarray) -> np.ndarray:
+        """(n, Q) squared spatial distances between the rows and points ``xy`` (Q, 2)."""
+        return ((self.rows[:, None, :2] - np.asarray(xy, dtype=float)[None, :, :]) ** 2).sum(-1)
 
     def variance_of_each_at(self, xy: np.ndarray, t: float) -> np.ndarray:
         """(N,) the posterior variance of target ``j`` at its own point ``xy[j]`` (xy: (N, 2)) at time ``t``.
@@ -215,7 +218,6 @@ class TargetBeliefs:
         """
         if self.n_rows == 0:
             return np.ones(self.n_targets)
-        sq_dist = ((self.rows[:, None, :2] - np.asarray(xy, dtype=float)[None, :, :]) ** 2).sum(-1)
-        cross = self.cross_covariance(sq_dist, [t])  # (n, N): column j is target j's point
+        cross = self.cross_covariance(self._sq_dist_to_points(xy), [t])  # (n, N): column j is target j's point
         var = 1.0 - np.einsum("aj,jab,bj->j", cross, self._masked_precision(), cross)
         return np.maximum(var, 0.0)

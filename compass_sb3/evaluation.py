@@ -40,16 +40,25 @@ from compass_sb3.zoo import parse_override
 if TYPE_CHECKING:
     from compass_sb3.baselines import TeamPolicy
 
-LEARNED_METHODS = ("compass", "stamp_star", "no_presence", "no_spatial_attention", "no_temporal_attention")
+LEARNED_METHODS = (
+    "compass",
+    "stamp_star",
+    "no_presence",
+    "no_presence_distance",
+    "no_spatial_attention",
+    "no_temporal_attention",
+)
 HEURISTIC_METHODS = ("auction", "coverage", "random")
 METHODS = LEARNED_METHODS + HEURISTIC_METHODS
-ABLATIONS = ("compass", "no_presence", "no_spatial_attention", "no_temporal_attention")
+ABLATIONS = ("compass", "no_presence", "no_presence_distance", "no_spatial_attention", "no_temporal_attention")
 # The policy switches that identify a learned method's architecture.
 METHOD_SWITCHES = {
-    "compass": dict(presence=True, spatial_attention=True, temporal_attention=True, share_parameters=True,
-                    centralized_critic=True),
+    "compass": dict(presence=True, nearest_agent_distance=True, spatial_attention=True, temporal_attention=True,
+                    share_parameters=True, centralized_critic=True),
     "stamp_star": dict(share_parameters=False, centralized_critic=False),
-    "no_presence": dict(presence=False),
+    "no_presence": dict(presence=False, nearest_agent_distance=True),
+    # Ours: No PresenceInfo without the distance to the nearest agent either (docs/policy.md).
+    "no_presence_distance": dict(presence=False, nearest_agent_distance=False),
     "no_spatial_attention": dict(spatial_attention=False),
     "no_temporal_attention": dict(temporal_attention=False),
 }  # fmt: skip
@@ -57,6 +66,7 @@ LABELS = {
     "compass": "COMPASS",
     "stamp_star": "STAMP*",
     "no_presence": "No PresenceInfo",
+    "no_presence_distance": "No PresenceInfo+Distance",
     "no_spatial_attention": "No SpatialAttn",
     "no_temporal_attention": "No TemporalAttn",
     "auction": "Auction",

@@ -48,6 +48,8 @@ class CompassPolicy(ActorCriticPolicy):
     :param n_layers: spatial Transformer layers
     :param ff_dim: feed-forward width of the spatial Transformer (None: 2 * d_model)
     :param presence: use the agent-presence flag and embedding ("No PresenceInfo" ablation: False)
+    :param nearest_agent_distance: append the distance to the nearest agent to the final node embedding (False
+        with ``presence=False``: the actor cannot see where its teammates are, docs/policy.md)
     :param spatial_attention: Transformer over the nodes ("No SpatialAttn" ablation: False, neighbour mean pooling)
     :param temporal_attention: attention over the history ("No TemporalAttn" ablation: False, uniform average)
     :param share_parameters: one network for all agents (STAMP*: False, one network per agent)
@@ -67,6 +69,7 @@ class CompassPolicy(ActorCriticPolicy):
         n_layers: int = 1,
         ff_dim: int | None = None,
         presence: bool = True,
+        nearest_agent_distance: bool = True,
         spatial_attention: bool = True,
         temporal_attention: bool = True,
         share_parameters: bool = True,
@@ -87,9 +90,9 @@ class CompassPolicy(ActorCriticPolicy):
         require("ff_dim", ff_dim, ff_dim is None or (is_integer(ff_dim) and ff_dim >= 1), "None or an integer >= 1")
         if use_sde:
             raise ValueError("use_sde must be False: CompassPolicy acts in a discrete action space")
-        switches = {"presence": presence, "spatial_attention": spatial_attention,
-                    "temporal_attention": temporal_attention, "share_parameters": share_parameters,
-                    "centralized_critic": centralized_critic}  # fmt: skip
+        switches = {"presence": presence, "nearest_agent_distance": nearest_agent_distance,
+                    "spatial_attention": spatial_attention, "temporal_attention": temporal_attention,
+                    "share_parameters": share_parameters, "centralized_critic": centralized_critic}  # fmt: skip
         for name, value in switches.items():
             require(name, value, isinstance(value, bool), "True or False")
         self.d_model = d_model
@@ -97,6 +100,7 @@ class CompassPolicy(ActorCriticPolicy):
         self.n_layers = n_layers
         self.ff_dim = ff_dim if ff_dim is not None else 2 * d_model
         self.presence = presence
+        self.nearest_agent_distance = nearest_agent_distance
         self.spatial_attention = spatial_attention
         self.temporal_attention = temporal_attention
         self.share_parameters = share_parameters
@@ -117,6 +121,7 @@ class CompassPolicy(ActorCriticPolicy):
             n_layers=self.n_layers,
             ff_dim=self.ff_dim,
             presence=self.presence,
+            nearest_agent_distance=self.nearest_agent_distance,
             spatial_attention=self.spatial_attention,
             temporal_attention=self.temporal_attention,
         )

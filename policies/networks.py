@@ -129,6 +129,7 @@ class SpatioTemporalEncoder(nn.Module):
     :param n_layers: spatial Transformer layers (or pooling rounds without spatial attention)
     :param ff_dim: feed-forward width of the spatial Transformer
     :param presence: use the presence flag and the presence embedding
+    :param nearest_agent_distance: append the distance to the nearest agent to the final embedding
     :param spatial_attention: Transformer over all nodes (False: mean pooling over graph neighbours)
     :param temporal_attention: attention over the history (False: uniform average)
     """
@@ -141,11 +142,13 @@ class SpatioTemporalEncoder(nn.Module):
         n_layers: int,
         ff_dim: int,
         presence: bool,
+        nearest_agent_distance: bool,
         spatial_attention: bool,
         temporal_attention: bool,
     ) -> None:
         super().__init__()
         self.presence = presence
+        self.nearest_agent_distance = nearest_agent_distance
         self.input_projection = InputProjection(layout, d_model, presence)
         self.temporal = TemporalEncoder(d_model, n_heads, temporal_attention)
         self.laplacian = nn.Linear(LAPLACIAN_ENCODING_DIM, d_model)
@@ -155,7 +158,7 @@ class SpatioTemporalEncoder(nn.Module):
             self.spatial: nn.Module = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
         else:
             self.spatial = NeighbourMeanPooling(d_model, n_layers)
-        self.output = nn.Linear(d_model + 1, d_model)
+        self.output = nn.Linear(d_model + int(nearest_agent_distance), d_model)
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Observation tensors (batch first, as SB3 preprocesses them) to (B, K, d) node embeddings."""
@@ -174,7 +177,9 @@ class SpatioTemporalEncoder(nn.Module):
             nodes = self.spatial(nodes, obs["graph_neighbors"].long())
         else:
             nodes = self.spatial(nodes)
-        return self.output(torch.cat([nodes, nearest_agent], dim=-1))
+        if self.nearest_agent_distance:
+            nodes = torch.cat([nodes, nearest_agent], dim=-1)
+        return self.output(nodes)
 
 
 def gather_nodes(nodes: torch.Tensor, index: torch.Tensor, group: int = 1) -> torch.Tensor:

@@ -95,11 +95,12 @@ def test_groups_that_differ_are_not_merged(vec_env, batch):
     "variant",
     [
         dict(presence=False),
+        dict(presence=False, nearest_agent_distance=False),
         dict(spatial_attention=False),
         dict(temporal_attention=False),
         dict(share_parameters=False, centralized_critic=False),
     ],
-    ids=["no-presence", "no-spatial-attention", "no-temporal-attention", "stamp-star"],
+    ids=["no-presence", "no-presence-distance", "no-spatial-attention", "no-temporal-attention", "stamp-star"],
 )
 def test_ablations_build_and_give_valid_distributions(vec_env, batch, variant):
     policy = make_policy(vec_env, **variant)
@@ -175,6 +176,21 @@ def test_presence_embedding_marks_exactly_the_agents_nodes_at_every_step(vec_env
         expected[list(nodes)] = 1.0
         torch.testing.assert_close(present[0].float(), expected)
         obs, *_ = vec_env.step(np.array([np.flatnonzero(mask)[0] for mask in obs["action_mask"]]))
+
+
+@pytest.mark.parametrize("nearest_agent_distance", [True, False])
+def test_only_the_distance_tells_a_no_presence_actor_where_the_team_stands(vec_env, batch, nearest_agent_distance):
+    policy = make_policy(vec_env, presence=False, nearest_agent_distance=nearest_agent_distance)
+    moved = {key: value.clone() for key, value in batch.items()}
+    moved["node_history"][..., -1] = 1.0 - moved["node_history"][..., -1]  # presence flags of other nodes
+    moved["node_graph"][..., -1] = moved["node_graph"][..., -1].flip(-1)  # distances of a team elsewhere
+    with torch.no_grad():
+        logits, _ = policy.logits_and_values(batch)
+        moved_logits, _ = policy.logits_and_values(moved)
+    if nearest_agent_distance:
+        assert not torch.allclose(logits, moved_logits)
+    else:
+        torch.testing.assert_close(logits, moved_logits, rtol=0, atol=0)
 
 
 def test_neighbour_mean_pooling_ignores_padding():

@@ -36,6 +36,7 @@ ALGO_KEYWORDS = {
 # The switch each ablation file sets in every block's policy_kwargs (paper Table II, Section V-A).
 ABLATIONS = {
     "compass_no_presence.yml": {"presence": False},
+    "compass_no_presence_distance.yml": {"presence": False, "nearest_agent_distance": False},
     "compass_no_spatial_attention.yml": {"spatial_attention": False},
     "compass_no_temporal_attention.yml": {"temporal_attention": False},
     "stamp_star.yml": {"share_parameters": False, "centralized_critic": False},

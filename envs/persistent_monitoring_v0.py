@@ -66,8 +66,11 @@ The three terms are in every step's `info` (`info_gain`, `coverage_penalty`, `pa
 the paper's end-of-curriculum values (rho = 1: 1.5, 0.4, 0.1), and a training curriculum recombines the terms.
 
 ## Episode end
-After `budget` action steps. Persistent monitoring has no terminal state, so this is a *truncation*
-(`truncations[agent] = True`, `terminations[agent] = False`) and a learner should bootstrap from the last state.
+After `budget` action steps. With `mission_end="truncation"` (the default) this is a *truncation*
+(`truncations[agent] = True`, `terminations[agent] = False`): monitoring would go on, and a learner bootstraps from
+the last state. With `mission_end="termination"` the mission is over (`terminations[agent] = True`): the budget is
+part of the task, as in the paper, and the return counts only the budget's steps. The remaining budget is in
+`state()`, so a centralized critic can tell how far the end is either way.
 The last step's `info` holds `episode_metrics` (Avg Unc, JSD, RMSE, Min/Avg Visits); with `track_metrics=True`
 every step's info also holds that step's `metrics`, and the episode values average over all steps. Without it the
 grid metrics of `episode_metrics` come from the final step alone (`metric_steps` says how many steps they average).
@@ -112,6 +115,8 @@ GP_JITTER = 1e-6
 DETECTION_POSITIONS = ("target", "agent")
 # Where the information gain is measured: over the graph's nodes (paper) or at the targets' true positions (ours).
 INFO_GAIN_SITES = ("nodes", "targets")
+# How the budget's last step ends an episode: a truncation (bootstrapped by learners) or a termination (not).
+MISSION_ENDS = ("truncation", "termination")
 # The paper's metrics in info["episode_metrics"] (which also holds "metric_steps", the steps they average over).
 EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # Node indices travel as int16 in the per-node neighbour table of the observation.
@@ -151,6 +156,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         or "targets" (at each target's true position, a privileged training signal; see the Rewards section)
     :param space_length_scale: spatial length scale of the GP kernel (authors' code: 0.1)
     :param time_length_scale: temporal length scale of the GP kernel, time units (ours: 0.4)
+    :param mission_end: how the budget's last step ends an episode, "truncation" or "termination" (Episode end)
     :param obs_dtype: dtype of the node tensors, "float16" or "float32"
     :param track_metrics: compute the grid metrics at every step (evaluation), not only at the last one
     :param render_mode: None, "human" or "rgb_array"
@@ -181,6 +187,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         info_gain_at: str = "nodes",
         space_length_scale: float = 0.1,
         time_length_scale: float = 0.4,
+        mission_end: str = "truncation",
         obs_dtype: str = "float16",
         track_metrics: bool = False,
         render_mode: str | None = None,
@@ -191,8 +198,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             sensing_radius=sensing_radius, target_speed=target_speed, budget=budget, history=history,
             pool_stride=pool_stride, horizon=horizon, reward_weights=reward_weights,
             detection_position=detection_position, info_gain_at=info_gain_at, space_length_scale=space_length_scale,
-            time_length_scale=time_length_scale, obs_dtype=obs_dtype, track_metrics=track_metrics,
-            render_mode=render_mode, render_target=render_target,
+            time_length_scale=time_length_scale, mission_end=mission_end, obs_dtype=obs_dtype,
+            track_metrics=track_metrics, render_mode=render_mode, render_target=render_target,
         )  # fmt: skip
         require("n_nodes", n_nodes, is_integer(n_nodes) and 3 <= n_nodes <= MAX_NODES,
                 f"an integer in [3, {MAX_NODES}]")  # fmt: skip
@@ -219,6 +226,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "a number > 0")  # fmt: skip
         require("time_length_scale", time_length_scale, is_real(time_length_scale) and time_length_scale > 0,
                 "a number > 0")  # fmt: skip
+        require("mission_end", mission_end, mission_end in MISSION_ENDS, f"one of {MISSION_ENDS}")
         require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
         require("track_metrics", track_metrics, isinstance(track_metrics, bool), "True or False")
         require("render_mode", render_mode, render_mode is None or render_mode in self.metadata["render_modes"],
@@ -242,6 +250,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.info_gain_at = info_gain_at
         self.space_length_scale = float(space_length_scale)
         self.time_length_scale = float(time_length_scale)
+        self.mission_end = mission_end
         self.obs_dtype = obs_dtype
         self.track_metrics = track_metrics
         self.render_mode = render_mode
@@ -368,16 +377,17 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         if self.track_metrics:
             step_info["metrics"] = self._accumulate_metrics()
 
-        truncated = self.steps >= self.budget
-        if truncated:
+        ended = self.steps >= self.budget
+        if ended:
             step_info["episode_metrics"] = self.episode_metrics()
         observations = self._observations()
         rewards = {agent: reward for agent in self.agents}
-        terminations = {agent: False for agent in self.agents}
-        truncations = {agent: truncated for agent in self.agents}
+        terminated = ended and self.mission_end == "termination"
+        terminations = {agent: terminated for agent in self.agents}
+        truncations = {agent: ended and not terminated for agent in self.agents}
         infos = {agent: {key: (dict(v) if isinstance(v, dict) else v) for key, v in step_info.items()}
                  for agent in self.agents}  # fmt: skip
-        if truncated:
+        if ended:
             self.agents = []
         if self.render_mode == "human":
             self.render()

@@ -476,6 +476,23 @@ def test_integer_like_actions_are_accepted(action):
 
 
 # ------------------------------------------------------------------------------------------------ episode end
+def test_mission_end_termination_terminates_at_the_budget_instead():
+    env = make_env(budget=4, mission_end="termination")
+    rng = np.random.default_rng(3)
+    observations, _ = env.reset(seed=2)
+    for step in range(1, env.budget + 1):
+        observations, _, terminations, truncations, infos = env.step(masked_actions(rng, observations))
+        assert all(terminations.values()) == (step == env.budget) and not any(truncations.values())
+        assert any(terminations.values()) == (step == env.budget)
+    assert env.agents == [] and "episode_metrics" in infos["agent_0"]
+    parallel_api_test(make_env(budget=6, mission_end="termination"), num_cycles=20)
+
+
+def test_mission_end_rejects_unknown_values():
+    with pytest.raises(ValueError, match="mission_end must be one of \\('truncation', 'termination'\\)"):
+        make_env(mission_end="terminate")
+
+
 def test_episode_truncates_after_budget():
     env = make_env(budget=6)
     rng = np.random.default_rng(8)

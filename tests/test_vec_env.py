@@ -79,6 +79,15 @@ def test_truncation_is_flagged_for_bootstrapping(num_cpus):
     vec_env.close()
 
 
+def test_termination_is_not_flagged_for_bootstrapping():
+    vec_env = make_vec_env(1, {**SMALL, "mission_end": "termination"}, seed=0)
+    obs = vec_env.reset()
+    for _ in range(SMALL["budget"]):
+        obs, _, dones, infos = vec_env.step(first_valid_actions(obs))
+    assert dones.all() and all(info["TimeLimit.truncated"] is False for info in infos)
+    vec_env.close()
+
+
 def test_terminal_observation_is_the_last_observation_of_the_episode():
     vec_env = make_vec_env(1, SMALL, seed=2)
     env = persistent_monitoring_v0.parallel_env(**SMALL)

@@ -13,7 +13,11 @@ from compass_sb3.registration import PAPER_SETTING
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = MODELS / "compass_k200_m3.zip"
 # Every trained model of the model cards and the method whose architecture switches it must have.
-TRAINED_MODELS = {"compass_k200_m3.zip": "compass", "no_presence_k200_m3.zip": "no_presence"}
+TRAINED_MODELS = {
+    "compass_k200_m3.zip": "compass",
+    "no_presence_k200_m3.zip": "no_presence",
+    "stamp_star_k200_m3.zip": "stamp_star",
+}
 # The model card's training length (models/README.md) and the size bound of the issue that asked for it.
 TRAINED_AGENT_STEPS = 1_000_000
 MAX_MODEL_BYTES = 10 * 2**20

@@ -1,0 +1,99 @@
+"""How much of the return a trained model's critic explains, against a linear fit on the remaining budget alone.
+
+Collects rollouts with the model's own ``collect_rollouts`` (its reward scale and curriculum weights, sampled moves)
+on training-like episodes (``--seed``, away from the evaluation seeds), then prints:
+
+- the explained variance of the critic against the GAE returns (what SB3 logs as ``train/explained_variance``);
+- the Monte Carlo return of every step whose episode lies inside the rollouts (of the rewards as SB3's buffer holds
+  them: at a truncation SB3 adds the discounted value of the last state), and the explained variance of the
+  critic and of a linear fit on the remaining budget (the last entry of ``state``) against it, on held-out teams;
+- per remaining budget: the mean reward, the mean return and the critic's mean value.
+
+    python benchmarks/critic_fit.py models/compass_k200_m3.zip --conf zoo_configs/compass.yml
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+from sklearn.linear_model import LinearRegression
+from stable_baselines3.common.utils import explained_variance
+
+from compass_sb3.ppo import CompassPPO
+from compass_sb3.train import build_vec_env
+from compass_sb3.validation import positive_int
+from compass_sb3.zoo import load_hyperparameters, parse_override
+
+
+def monte_carlo_returns(rewards: np.ndarray, starts: np.ndarray, gamma: float) -> np.ndarray:
+    """(T, E) discounted returns to each episode's end; NaN where the episode is cut by the rollouts' ends."""
+    n_steps, n_envs = rewards.shape
+    returns = np.full((n_steps, n_envs), np.nan)
+    for e in range(n_envs):
+        bounds = [t for t in range(n_steps) if starts[t, e]] + [n_steps]
+        for begin, end in zip(bounds[:-1], bounds[1:], strict=True):
+            if end == n_steps:
+                break  # the last episode goes on after the rollouts
+            g = 0.0
+            for t in range(end - 1, begin - 1, -1):
+                g = rewards[t, e] + gamma * g
+                returns[t, e] = g
+    return returns
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("model", type=Path, help="a CompassPPO .zip")
+    parser.add_argument("--conf", type=Path, required=True, help="the zoo config the model was trained with")
+    parser.add_argument("--env", default="PersistentMonitoringCPU-v0", help="its block")
+    parser.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY:VALUE", help="env keywords to override")
+    parser.add_argument("--teams", type=positive_int, default=16, help="env copies (teams)")
+    parser.add_argument("--rollouts", type=positive_int, default=2, help="rollouts of the model's n_steps")
+    parser.add_argument("--seed", type=int, default=777, help="env seed")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(1)
+    config = load_hyperparameters(args.conf, args.env)
+    config.env_kwargs.update(parse_override(args.env_kwargs, "--env-kwargs"))
+    env = build_vec_env(config, args.teams, seed=args.seed)
+    budget_steps = env.get_attr("budget")[0]
+    model = CompassPPO.load(args.model, env=env, device="cpu", tensorboard_log=None)
+    _, callback = model._setup_learn(10**9, None)
+    callback.on_training_start({}, {})
+    buffer = model.rollout_buffer
+    parts: dict[str, list[np.ndarray]] = {"values": [], "rewards": [], "starts": [], "budget": []}
+    for _ in range(args.rollouts):
+        model.collect_rollouts(model.env, callback, buffer, model.n_steps)
+        gae_fit = explained_variance(buffer.values.ravel(), buffer.returns.ravel())
+        print(f"EV of the critic against the GAE returns: {gae_fit:.3f}")
+        parts["values"].append(buffer.values.copy())
+        parts["rewards"].append(buffer.rewards.copy())
+        parts["starts"].append(buffer.episode_starts.copy())
+        parts["budget"].append(buffer.observations["state"][..., -1].copy())
+    values, rewards, starts, budget = (np.concatenate(parts[k]) for k in ("values", "rewards", "starts", "budget"))
+    env.close()
+
+    returns = monte_carlo_returns(rewards, starts, model.gamma)
+    full = ~np.isnan(returns)
+    team = np.broadcast_to(np.arange(returns.shape[1]) // model.team_size, returns.shape)[full]
+    held_out = team % 2 == 1
+    y, v, b, r = returns[full], values[full], budget[full][:, None], rewards[full]
+    fit = LinearRegression().fit(b[~held_out], y[~held_out])
+    print(f"steps with a whole episode: {full.sum()} of {full.size}; return mean {y.mean():.3f}, std {y.std():.3f}")
+    critic_fit = explained_variance(v[held_out], y[held_out])
+    budget_fit = explained_variance(fit.predict(b[held_out]), y[held_out])
+    print(f"EV against the return, held-out teams: critic {critic_fit:.3f}, linear fit on the remaining budget "
+          f"{budget_fit:.3f}")  # fmt: skip
+    print(f"critic's mean error (value - return): {(v - y).mean():+.3f}")
+    print("remaining budget | mean reward | mean return | critic's mean value")
+    remaining = np.round(b[:, 0] * budget_steps).astype(int)
+    for n in sorted(set(remaining), reverse=True):
+        chosen = remaining == n
+        print(f"{n:16d} | {r[chosen].mean():11.3f} | {y[chosen].mean():11.3f} | {v[chosen].mean():19.3f}")
+
+
+if __name__ == "__main__":
+    main()

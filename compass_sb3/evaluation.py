@@ -43,6 +43,7 @@ if TYPE_CHECKING:
 LEARNED_METHODS = (
     "compass",
     "stamp_star",
+    "stamp_star_no_comm",
     "no_presence",
     "no_presence_distance",
     "no_spatial_attention",
@@ -56,15 +57,19 @@ METHOD_SWITCHES = {
     "compass": dict(presence=True, nearest_agent_distance=True, spatial_attention=True, temporal_attention=True,
                     share_parameters=True, centralized_critic=True),
     "stamp_star": dict(share_parameters=False, centralized_critic=False),
+    "stamp_star_no_comm": dict(share_parameters=False, centralized_critic=False),
     "no_presence": dict(presence=False, nearest_agent_distance=True),
     # Ours: No PresenceInfo without the distance to the nearest agent either (docs/policy.md).
     "no_presence_distance": dict(presence=False, nearest_agent_distance=False),
     "no_spatial_attention": dict(spatial_attention=False),
     "no_temporal_attention": dict(temporal_attention=False),
 }  # fmt: skip
+# The env keywords a method runs with on top of the shared ``--env-kwargs`` (the paper's STAMP* does not communicate).
+METHOD_ENV_KWARGS = {"stamp_star_no_comm": {"communication": "none"}}
 LABELS = {
     "compass": "COMPASS",
     "stamp_star": "STAMP*",
+    "stamp_star_no_comm": "STAMP* (no comm.)",
     "no_presence": "No PresenceInfo",
     "no_presence_distance": "No PresenceInfo+Distance",
     "no_spatial_attention": "No SpatialAttn",
@@ -110,9 +115,9 @@ class RunSpec:
         return (self.method, self.n_nodes, self.n_agents, self.n_targets, self.budget, self.run)
 
     def env_kwargs(self) -> dict[str, Any]:
-        """The keywords of the run's env: the shared ``--env-kwargs`` and the setting's size."""
+        """The keywords of the run's env: the shared ``--env-kwargs``, the method's own and the setting's size."""
         size = dict(n_nodes=self.n_nodes, n_agents=self.n_agents, n_targets=self.n_targets, budget=self.budget)
-        return {**dict(self.extra_env_kwargs), **size}
+        return {**dict(self.extra_env_kwargs), **METHOD_ENV_KWARGS.get(self.method, {}), **size}
 
 
 @functools.cache

@@ -19,7 +19,9 @@ observations, infos = env.reset(seed=0)
 
 M agents on a k-nearest-neighbour graph of K nodes in the unit square keep a belief over N moving targets (the
 COMPASS paper, Section III). Each target has its own Gaussian process over (x, y, t); every agent's detections and
-misses are broadcast, so one belief serves the whole team.
+misses are broadcast, so one belief serves the whole team (`communication="shared"`, the default). With
+`communication="none"` (the paper's STAMP* baseline) each agent also keeps a belief of its own measurements and acts
+on that alone; the team's belief still records everything, for the reward and the metrics (Communication).
 
 ## Time model
 Agents move at unit speed along edges; targets at `target_speed` times that speed. One action step moves every
@@ -50,6 +52,13 @@ time_length_scale` are forgotten. GP: Matérn nu = 1.5, length scales (`space_le
   all agents' coordinates, remaining budget as a fraction.
 
 `node_history` and `node_graph` are float16 by default (`obs_dtype="float32"` on request).
+
+## Communication
+`communication="shared"`: every agent observes the team's belief and every agent's position (presence, distance to
+the nearest agent). `communication="none"`: agent m's `node_history` holds the GP of its own detections and misses
+only, its presence column marks only its own node and its `node_graph` distance is to itself; the reward, `state`,
+the metrics and the picture use the team's belief of all measurements (what the mission has gathered, as in the
+evaluation of every method). With one agent the two are the same.
 
 ## Rewards
 One team reward, the same for every agent: `R = w_info * IG - w_cov * CP - w_path * PP` (paper, Section IV-B).
@@ -117,6 +126,8 @@ DETECTION_POSITIONS = ("target", "agent")
 INFO_GAIN_SITES = ("nodes", "targets")
 # How the budget's last step ends an episode: a truncation (bootstrapped by learners) or a termination (not).
 MISSION_ENDS = ("truncation", "termination")
+# What an agent's observation is built from: the team's shared measurements or only its own.
+COMMUNICATIONS = ("shared", "none")
 # The paper's metrics in info["episode_metrics"] (which also holds "metric_steps", the steps they average over).
 EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # Node indices travel as int16 in the per-node neighbour table of the observation.
@@ -157,6 +168,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     :param space_length_scale: spatial length scale of the GP kernel (authors' code: 0.1)
     :param time_length_scale: temporal length scale of the GP kernel, time units (ours: 0.4)
     :param mission_end: how the budget's last step ends an episode, "truncation" or "termination" (Episode end)
+    :param communication: what an agent observes, the team's belief and positions ("shared") or only its own
+        measurements and position ("none", the paper's STAMP*; see Communication)
     :param obs_dtype: dtype of the node tensors, "float16" or "float32"
     :param track_metrics: compute the grid metrics at every step (evaluation), not only at the last one
     :param render_mode: None, "human" or "rgb_array"
@@ -188,6 +201,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         space_length_scale: float = 0.1,
         time_length_scale: float = 0.4,
         mission_end: str = "truncation",
+        communication: str = "shared",
         obs_dtype: str = "float16",
         track_metrics: bool = False,
         render_mode: str | None = None,
@@ -198,8 +212,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             sensing_radius=sensing_radius, target_speed=target_speed, budget=budget, history=history,
             pool_stride=pool_stride, horizon=horizon, reward_weights=reward_weights,
             detection_position=detection_position, info_gain_at=info_gain_at, space_length_scale=space_length_scale,
-            time_length_scale=time_length_scale, mission_end=mission_end, obs_dtype=obs_dtype,
-            track_metrics=track_metrics, render_mode=render_mode, render_target=render_target,
+            time_length_scale=time_length_scale, mission_end=mission_end, communication=communication,
+            obs_dtype=obs_dtype, track_metrics=track_metrics, render_mode=render_mode, render_target=render_target,
         )  # fmt: skip
         require("n_nodes", n_nodes, is_integer(n_nodes) and 3 <= n_nodes <= MAX_NODES,
                 f"an integer in [3, {MAX_NODES}]")  # fmt: skip
@@ -227,6 +241,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         require("time_length_scale", time_length_scale, is_real(time_length_scale) and time_length_scale > 0,
                 "a number > 0")  # fmt: skip
         require("mission_end", mission_end, mission_end in MISSION_ENDS, f"one of {MISSION_ENDS}")
+        require("communication", communication, communication in COMMUNICATIONS, f"one of {COMMUNICATIONS}")
         require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
         require("track_metrics", track_metrics, isinstance(track_metrics, bool), "True or False")
         require("render_mode", render_mode, render_mode is None or render_mode in self.metadata["render_modes"],
@@ -251,6 +266,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.space_length_scale = float(space_length_scale)
         self.time_length_scale = float(time_length_scale)
         self.mission_end = mission_end
+        self.communication = communication
         self.obs_dtype = obs_dtype
         self.track_metrics = track_metrics
         self.render_mode = render_mode
@@ -270,14 +286,21 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.n_graph_features = 2 + LAPLACIAN_ENCODING_DIM + 1
         self.state_size = 4 * n_targets + 2 * n_agents + 1
         self._build_spaces()
-        self._belief = TargetBeliefs(
-            n_targets, self.space_length_scale, self.time_length_scale,
-            window=WINDOW_LENGTH_SCALES * self.time_length_scale, jitter=GP_JITTER,
-        )  # fmt: skip
-        self._history = PooledHistory(history, pool_stride, n_nodes, self.n_node_features, OBS_DTYPES[obs_dtype])
+        self._belief = self._new_belief()
+        # Without communication, agent m observes its own belief and history; with it, all observe the team's.
+        n_views = n_agents if communication == "none" else 1
+        self._agent_beliefs = [self._new_belief() for _ in range(n_agents)] if communication == "none" else []
+        self._histories = [
+            PooledHistory(history, pool_stride, n_nodes, self.n_node_features, OBS_DTYPES[obs_dtype])
+            for _ in range(n_views)
+        ]
         self._metric_grid = metric_grid()
         self._np_random: np.random.Generator | None = None
         self._figure = None
+
+    def _new_belief(self) -> TargetBeliefs:
+        window = WINDOW_LENGTH_SCALES * self.time_length_scale
+        return TargetBeliefs(self.n_targets, self.space_length_scale, self.time_length_scale, window, GP_JITTER)
 
     # ----------------------------------------------------------------------------------------------- spaces
     def _build_spaces(self) -> None:
@@ -324,9 +347,11 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         static = np.concatenate([self.graph.positions, self.graph.laplacian_encoding, np.zeros((self.n_nodes, 1))], 1)
         self._static_node_graph = to_dtype(static, OBS_DTYPES[self.obs_dtype])
         self._graph_neighbors = self.graph.neighbors.astype(np.int16)
-        self._belief.reset()
-        self._belief.set_query_points(self.graph.positions)
-        self._history.reset()
+        for belief in (self._belief, *self._agent_beliefs):
+            belief.reset()
+            belief.set_query_points(self.graph.positions)
+        for history in self._histories:
+            history.reset()
         self._record_observations()
         self._update_features(*self._belief.predict_at_query_points([self.time, self.time + self.horizon]))
         infos = {agent: {} for agent in self.agents}
@@ -352,7 +377,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             path.append(int(node))
 
         belief = self._belief
-        belief.forget_before(self.time - belief.window)
+        for each in (belief, *self._agent_beliefs):
+            each.forget_before(self.time - each.window)
         _, var_before = belief.predict_at_query_points([self.time])
         target_var_before = self._variance_at_targets() if self.info_gain_at == "targets" else None
         self._record_observations()
@@ -467,43 +493,61 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         return self._belief.variance_of_each_at(self.routes.positions(self.time), self.time)
 
     def _record_observations(self) -> None:
-        """Sense every target from every agent's node and add the team's shared observations to the belief."""
+        """Sense every target from every agent's node; record the team's observations (and each agent's own)."""
         agent_xy = self.graph.positions[self.agent_nodes]
         target_xy = self.routes.positions(self.time)
         detected = np.linalg.norm(agent_xy[:, None] - target_xy[None], axis=-1) <= self.sensing_radius  # (M, N)
         self.visits += detected.any(0)
         # Agents sharing a node make one observation (duplicate GP inputs would make the kernel singular).
         _, first = np.unique(self.agent_nodes, return_index=True)
-        node_xy, node_detected = agent_xy[first], detected[first]
-        stamps = np.full((len(first), 1), self.time)
+        self._belief.add(*self._observation_rows(agent_xy[first], detected[first], target_xy))
+        for m, belief in enumerate(self._agent_beliefs):
+            belief.add(*self._observation_rows(agent_xy[m : m + 1], detected[m : m + 1], target_xy))
+
+    def _observation_rows(
+        self, node_xy: np.ndarray, node_detected: np.ndarray, target_xy: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """GP rows, values and membership (:meth:`TargetBeliefs.add`) of observations from distinct nodes now.
+
+        :param node_xy: (n, 2) the observing nodes' positions
+        :param node_detected: (n, N) which targets each node detects
+        :param target_xy: (N, 2) the targets' true positions
+        """
+        n_nodes = len(node_xy)
+        stamps = np.full((n_nodes, 1), self.time)
         if self.detection_position == "agent":
-            rows = np.hstack([node_xy, stamps])
             values = node_detected.T.astype(float)
-            member = np.ones_like(values, dtype=bool)
-        else:
-            seen = np.flatnonzero(detected.any(0))
-            miss_rows = np.hstack([node_xy, stamps])
-            hit_rows = np.hstack([target_xy[seen], np.full((len(seen), 1), self.time)])
-            rows = np.vstack([miss_rows, hit_rows])
-            member = np.zeros((self.n_targets, len(rows)), dtype=bool)
-            member[:, : len(first)] = ~node_detected.T
-            member[seen, len(first) + np.arange(len(seen))] = True
-            values = np.zeros(member.shape)
-            values[seen, len(first) + np.arange(len(seen))] = 1.0
-        self._belief.add(rows, values, member)
+            return np.hstack([node_xy, stamps]), values, np.ones_like(values, dtype=bool)
+        seen = np.flatnonzero(node_detected.any(0))
+        hit_rows = np.hstack([target_xy[seen], np.full((len(seen), 1), self.time)])
+        rows = np.vstack([np.hstack([node_xy, stamps]), hit_rows])
+        member = np.zeros((self.n_targets, len(rows)), dtype=bool)
+        member[:, :n_nodes] = ~node_detected.T
+        member[seen, n_nodes + np.arange(len(seen))] = True
+        values = np.zeros(member.shape)
+        values[seen, n_nodes + np.arange(len(seen))] = 1.0
+        return rows, values, member
 
     def _update_features(self, mean: np.ndarray, var: np.ndarray) -> None:
-        """Push this step's node features to the history and refresh the per-step observation parts."""
-        k = self.n_nodes
-        std = np.sqrt(var)
-        presence = np.zeros(k)
-        presence[self.agent_nodes] = 1.0
-        frame = np.concatenate([mean[:, :k].T, std[:, :k].T, mean[:, k:].T, std[:, k:].T, presence[:, None]], axis=1)
-        self._history.push(frame)
-        self._node_history, self._history_mask = self._history.pooled()
-        nearest_agent = np.minimum(self.graph.distances[self.agent_nodes].min(0), AGENT_DISTANCE_CLIP)
-        self._node_graph = self._static_node_graph.copy()
-        self._node_graph[:, -1] = nearest_agent
+        """Push this step's node features to the history and refresh the per-step observation parts.
+
+        :param mean: (N, 2 K) the team belief's mean at the nodes now and ``horizon`` later (time-major)
+        :param var: (N, 2 K) its variance
+        """
+        times = [self.time, self.time + self.horizon]
+        if self.communication == "shared":
+            predictions = [(mean, var)]
+            observers = [self.agent_nodes]
+        else:
+            predictions = [belief.predict_at_query_points(times) for belief in self._agent_beliefs]
+            observers = [self.agent_nodes[m : m + 1] for m in range(self.n_agents)]
+        self._views = []
+        for (view_mean, view_var), history, nodes in zip(predictions, self._histories, observers, strict=True):
+            history.push(self._node_frame(view_mean, view_var, nodes))
+            node_history, history_mask = history.pooled()
+            node_graph = self._static_node_graph.copy()
+            node_graph[:, -1] = np.minimum(self.graph.distances[nodes].min(0), AGENT_DISTANCE_CLIP)
+            self._views.append((node_history, history_mask, node_graph))
         self._state = np.concatenate(
             [
                 self.routes.positions(self.time).ravel(),
@@ -513,14 +557,24 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             ]
         ).astype(np.float32)
 
+    def _node_frame(self, mean: np.ndarray, var: np.ndarray, present: np.ndarray) -> np.ndarray:
+        """(K, 4N + 1) one frame of node features: mean and std now and later, presence of the ``present`` nodes."""
+        k = self.n_nodes
+        std = np.sqrt(var)
+        presence = np.zeros(k)
+        presence[present] = 1.0
+        return np.concatenate([mean[:, :k].T, std[:, :k].T, mean[:, k:].T, std[:, k:].T, presence[:, None]], axis=1)
+
     def _observations(self) -> dict[str, dict[str, np.ndarray]]:
         neighbors = self.graph.neighbors[self.agent_nodes]
         masks = self.graph.neighbor_mask[self.agent_nodes].astype(np.int8)
-        return {
-            agent: {
-                "node_history": self._node_history,
-                "history_mask": self._history_mask,
-                "node_graph": self._node_graph,
+        observations = {}
+        for m, agent in enumerate(self.agents):
+            node_history, history_mask, node_graph = self._views[m if self.communication == "none" else 0]
+            observations[agent] = {
+                "node_history": node_history,
+                "history_mask": history_mask,
+                "node_graph": node_graph,
                 "graph_neighbors": self._graph_neighbors,
                 "agent_id": np.array([m], dtype=np.int64),
                 "agent_node": np.array([self.agent_nodes[m]], dtype=np.int64),
@@ -528,8 +582,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "action_mask": masks[m],
                 "state": self._state,
             }
-            for m, agent in enumerate(self.agents)
-        }
+        return observations
 
     def scene(self) -> Scene:
         """What a picture of the current step shows (see ``compass_sb3.envs.rendering``)."""

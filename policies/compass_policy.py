@@ -1,6 +1,6 @@
 """``CompassPolicy``: an SB3 ``ActorCriticPolicy`` around the COMPASS spatio-temporal attention network.
 
-The actor reads only what an agent observes on board (the shared belief's node history, the graph, its own node
+The actor reads only what an agent observes on board (the node history of its belief, the graph, its own node
 and moves); the critic also reads the env's centralized ``state``, which the actor never sees. Observations of the M
 agents of one team decision share their node tensors, so the encoder runs once for them: whenever a batch holds
 such groups (consecutive rows, as the vector env and ``CompassPPO``'s minibatches lay them out) and they really

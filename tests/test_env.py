@@ -251,9 +251,12 @@ def test_node_graph_layout():
     assert clipped > 0  # some nodes are farther than the clip from the agent
 
 
-def _sklearn_belief(env, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """(N, K) mean and std at the graph's nodes at time t, from scikit-learn fitted on each target's rows."""
-    belief = env._belief
+def _sklearn_belief(env, t: float, belief=None) -> tuple[np.ndarray, np.ndarray]:
+    """(N, K) mean and std at the graph's nodes at time t, from scikit-learn fitted on each target's rows.
+
+    ``belief``: the ``TargetBeliefs`` whose rows to fit (default: the team's).
+    """
+    belief = env._belief if belief is None else belief
     xy = np.column_stack([env.graph.positions, np.full(env.n_nodes, t)])
     means, stds = [], []
     for j in range(env.n_targets):
@@ -491,6 +494,73 @@ def test_mission_end_termination_terminates_at_the_budget_instead():
 def test_mission_end_rejects_unknown_values():
     with pytest.raises(ValueError, match="mission_end must be one of \\('truncation', 'termination'\\)"):
         make_env(mission_end="terminate")
+
+
+def test_without_communication_each_agent_observes_the_gp_of_its_own_measurements():
+    env = make_env(communication="none", obs_dtype="float32", pool_stride=1, history=4, sensing_radius=0.25)
+    n = env.n_targets
+    rng = np.random.default_rng(3)
+    observations, _ = env.reset(seed=5)
+    log = {env.time: (env.graph.positions[env.agent_nodes].copy(), env.routes.positions(env.time))}
+    for _ in range(6):
+        for m, agent in enumerate(env.agents):
+            frame = observations[agent]["node_history"][:, -1]
+            belief = env._agent_beliefs[m]
+            mean_now, std_now = _sklearn_belief(env, env.time, belief)
+            mean_later, std_later = _sklearn_belief(env, env.time + env.horizon, belief)
+            np.testing.assert_allclose(frame[:, :n], mean_now.T, atol=1e-5)
+            np.testing.assert_allclose(frame[:, n : 2 * n], std_now.T, atol=1e-5)
+            np.testing.assert_allclose(frame[:, 2 * n : 3 * n], mean_later.T, atol=1e-5)
+            np.testing.assert_allclose(frame[:, 3 * n : 4 * n], std_later.T, atol=1e-5)
+            presence = np.zeros(env.n_nodes)
+            presence[env.agent_nodes[m]] = 1.0
+            np.testing.assert_array_equal(frame[:, -1], presence)
+            distance = np.minimum(env.graph.distances[env.agent_nodes[m]], 1.0)
+            np.testing.assert_allclose(observations[agent]["node_graph"][:, -1], distance, atol=1e-6)
+            # Its rows are its own: misses at its node (one per step), hits at targets within its sensing radius.
+            for i, (x, y, t) in enumerate(belief.rows):
+                agents, targets = log[t]
+                if belief.values[:, i].any():
+                    target = targets[np.flatnonzero(belief.values[:, i])[0]]
+                    np.testing.assert_array_equal(target, [x, y])
+                    assert np.linalg.norm(agents[m] - target) <= env.sensing_radius
+                else:
+                    np.testing.assert_array_equal(agents[m], [x, y])
+            misses = belief.rows[~belief.values.any(0)]
+            assert len(np.unique(misses[:, 2])) == len(misses)
+        observations, *_ = env.step(masked_actions(rng, observations))
+        log[env.time] = (env.graph.positions[env.agent_nodes].copy(), env.routes.positions(env.time))
+    # The team belief holds more than any one agent's.
+    assert env._belief.n_rows > max(belief.n_rows for belief in env._agent_beliefs)
+
+
+def test_communication_changes_the_observations_but_not_the_mission():
+    shared = run_episode(make_env(), seed=4, action_seed=1)
+    local = run_episode(make_env(communication="none"), seed=4, action_seed=1)
+    assert len(shared) == len(local)
+    for (_, *shared_step), (_, *local_step) in zip(shared[1:], local[1:], strict=True):
+        # Same moves, so the same rewards, terminations, truncations and infos (the team belief is unchanged).
+        assert_tree_equal(shared_step[1:], local_step[1:])
+        for agent, obs in local_step[0].items():
+            np.testing.assert_array_equal(obs["state"], shared_step[0][agent]["state"])
+    last_shared, last_local = shared[-1][1], local[-1][1]
+    assert not np.array_equal(last_shared["agent_0"]["node_history"], last_local["agent_0"]["node_history"])
+    assert not np.array_equal(last_local["agent_0"]["node_history"], last_local["agent_1"]["node_history"])
+
+
+def test_one_agent_without_communication_observes_the_team_belief():
+    shared = run_episode(make_env(n_agents=1), seed=4)
+    local = run_episode(make_env(n_agents=1, communication="none"), seed=4)
+    assert_tree_equal(shared, local)
+
+
+def test_communication_none_passes_the_parallel_api_test():
+    parallel_api_test(make_env(budget=6, communication="none"), num_cycles=20)
+
+
+def test_communication_rejects_unknown_values():
+    with pytest.raises(ValueError, match="communication must be one of \\('shared', 'none'\\)"):
+        make_env(communication="local")
 
 
 def test_episode_truncates_after_budget():

@@ -468,6 +468,22 @@ def test_env_kwargs_reach_every_run_and_are_kept_per_folder(tmp_path, capsys):
         ev.main([*argv, "--env-kwargs", "n_nodes:50"])
 
 
+def test_stamp_star_no_comm_runs_without_communication(tmp_path):
+    path = train_tiny(tmp_path / "stamp_star.zip", share_parameters=False, centralized_critic=False)
+    out = tmp_path / "out"
+    evaluate(out, methods=["stamp_star", "stamp_star_no_comm"], models={"stamp_star": path, "stamp_star_no_comm": path},
+             grid=[*SMALL[:-7], "--runs", "2", "--fig3-runs", "0", "--default-setting", "30", "2"])  # fmt: skip
+    rows = ev.read_results(out / "runs.csv")
+    by_method = {m: [r for r in rows if r["method"] == m] for m in ("stamp_star", "stamp_star_no_comm")}
+    assert [len(v) for v in by_method.values()] == [2, 2]
+    # The same policy on the same episodes sees other observations without communication, so it plays otherwise.
+    pairs = zip(by_method["stamp_star"], by_method["stamp_star_no_comm"], strict=True)
+    assert not all(np.array_equal(a["unc_over_time"], b["unc_over_time"]) for a, b in pairs)
+    spec = ev.RunSpec("stamp_star_no_comm", 30, 2, 2, 10, 0, 100_000, (("communication", "shared"),))
+    assert spec.env_kwargs()["communication"] == "none"
+    assert "communication" not in ev.RunSpec("stamp_star", 30, 2, 2, 10, 0, 100_000).env_kwargs()
+
+
 def test_a_folder_keeps_its_seed_and_model_files(models, tmp_path):
     """Resuming matches runs by method, setting and run index: another --seed or model file must not reuse them."""
     out = tmp_path / "out"

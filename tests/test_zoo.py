@@ -40,7 +40,10 @@ ABLATIONS = {
     "compass_no_spatial_attention.yml": {"spatial_attention": False},
     "compass_no_temporal_attention.yml": {"temporal_attention": False},
     "stamp_star.yml": {"share_parameters": False, "centralized_critic": False},
+    "stamp_star_no_communication.yml": {"share_parameters": False, "centralized_critic": False},
 }
+# The env keywords an ablation file adds to every block's env_kwargs.
+ABLATION_ENV_KWARGS = {"stamp_star_no_communication.yml": {"communication": "none"}}
 CONFIG_BLOCKS = [
     (path.name, env_id) for path in sorted(CONFIGS.glob("*.yml")) for env_id in yaml.safe_load(path.read_text())
 ]
@@ -97,9 +100,11 @@ def test_ablation_files_are_compass_yml_with_their_switch(name):
     ablation = yaml.safe_load((CONFIGS / name).read_text())
     for env_id, block in ablation.items():
         base = compass[env_id]
-        assert {k: v for k, v in block.items() if k != "policy_kwargs"} == {
-            k: v for k, v in base.items() if k != "policy_kwargs"
+        changed = ("policy_kwargs", "env_kwargs")
+        assert {k: v for k, v in block.items() if k not in changed} == {
+            k: v for k, v in base.items() if k not in changed
         }, env_id
+        assert block.get("env_kwargs", {}) == base.get("env_kwargs", {}) | ABLATION_ENV_KWARGS.get(name, {}), env_id
         parsed = load_hyperparameters(CONFIGS / name, env_id).algo_kwargs["policy_kwargs"]
         expected = load_hyperparameters(COMPASS_YML, env_id).algo_kwargs["policy_kwargs"] | ABLATIONS[name]
         assert parsed == expected, env_id
@@ -111,6 +116,8 @@ def test_ablation_switch_reaches_the_policy(name):
     model = CompassPPO(config.policy, build_vec_env(config, 1, seed=0), **config.algo_kwargs)
     for switch, value in ABLATIONS[name].items():
         assert getattr(model.policy, switch) is value, switch
+    for keyword, value in ABLATION_ENV_KWARGS.get(name, {}).items():
+        assert model.get_env().get_attr(keyword) == [value] * model.get_env().num_envs, keyword
     assert model.policy.d_model == 32 and model.n_steps == 20 and model.batch_size == 40
 
 

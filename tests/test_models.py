@@ -19,6 +19,7 @@ TRAINED_MODELS = {
     "stamp_star_k200_m3.zip": "stamp_star",
     "no_spatial_attention_k200_m3.zip": "no_spatial_attention",
     "no_temporal_attention_k200_m3.zip": "no_temporal_attention",
+    "no_presence_distance_k200_m3.zip": "no_presence_distance",
 }
 # The model card's training length (models/README.md) and the size bound of the issue that asked for it.
 TRAINED_AGENT_STEPS = 1_000_000

@@ -353,7 +353,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         for history in self._histories:
             history.reset()
         self._record_observations()
-        self._update_features(*self._belief.predict_at_query_points([self.time, self.time + self.horizon]))
+        shared = self.communication == "shared"
+        self._update_features(
+            self._belief.predict_at_query_points([self.time, self.time + self.horizon]) if shared else None
+        )
         infos = {agent: {} for agent in self.agents}
         if self.track_metrics:
             metrics = self._accumulate_metrics()
@@ -382,13 +385,17 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         _, var_before = belief.predict_at_query_points([self.time])
         target_var_before = self._variance_at_targets() if self.info_gain_at == "targets" else None
         self._record_observations()
-        mean, var = belief.predict_at_query_points([self.time, self.time + self.horizon])
-        self._update_features(mean, var)
+        # The team belief's prediction feeds the shared features and the node-averaged IG; skipped if neither needs it.
+        team_prediction = None
+        if self.communication == "shared" or self.info_gain_at == "nodes":
+            team_prediction = belief.predict_at_query_points([self.time, self.time + self.horizon])
+        self._update_features(team_prediction)
 
         if self.info_gain_at == "targets":
             info_gain = float((target_var_before - self._variance_at_targets()).sum())
         else:
-            info_gain = float((var_before - var[:, : self.n_nodes]).sum(0).mean())
+            var_after = team_prediction[1][:, : self.n_nodes]
+            info_gain = float((var_before - var_after).sum(0).mean())
         # An agent's observation is redundant where the belief is already certain; an agent that ends on the node of
         # an earlier agent of the same step observes nothing new at all and pays the full penalty.
         redundancy = 1.0 - var_before[:, destinations].mean(0)
@@ -528,17 +535,17 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         values[seen, n_nodes + np.arange(len(seen))] = 1.0
         return rows, values, member
 
-    def _update_features(self, mean: np.ndarray, var: np.ndarray) -> None:
+    def _update_features(self, team_prediction: tuple[np.ndarray, np.ndarray] | None) -> None:
         """Push this step's node features to the history and refresh the per-step observation parts.
 
-        :param mean: (N, 2 K) the team belief's mean at the nodes now and ``horizon`` later (time-major)
-        :param var: (N, 2 K) its variance
+        :param team_prediction: mean and variance (N, 2 K) of the team belief at the nodes now and ``horizon``
+            later (time-major); read only with shared communication (None otherwise)
         """
-        times = [self.time, self.time + self.horizon]
         if self.communication == "shared":
-            predictions = [(mean, var)]
+            predictions = [team_prediction]
             observers = [self.agent_nodes]
         else:
+            times = [self.time, self.time + self.horizon]
             predictions = [belief.predict_at_query_points(times) for belief in self._agent_beliefs]
             observers = [self.agent_nodes[m : m + 1] for m in range(self.n_agents)]
         self._views = []

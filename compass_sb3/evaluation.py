@@ -5,14 +5,16 @@
     compass eval --models compass=models/compass_k200_m3.zip stamp_star=PATH \\
         --nodes 100 200 400 --agents 2 3 5 --runs 10 --out results
 
-Every method meets the same episodes (common random numbers: run ``r`` of a setting uses seed ``--seed + r`` for
-the env and for the random baseline). Each finished run is appended at once to ``runs.csv`` (one line, flushed),
-so an interrupted evaluation resumes where it stopped (``evaluation.json`` keeps a folder to one ``--seed``,
-``--env-kwargs`` and model file per method); a run that crashes is written to ``errors.csv`` and the
-others go on. Learned methods come from the model files given with ``--models``; a method without one is skipped,
-never replaced. Outputs, all in ``--out``: ``runs.csv``, ``table1.md`` (the paper's Table I layout), ``table2.md``
-(ablations), ``comparison.md`` (COMPASS against each method at the default setting: means, standard errors and
-paired differences), ``fig3_uncertainty.png`` (Avg Unc over mission time), ``fig1_episode.png`` (one episode).
+Every method meets the same episodes (common random numbers: run ``r`` of a setting uses seed ``--seed + r`` for the
+env and for the random baseline). Each finished run is appended at once to ``runs.csv`` (one line, flushed), so an
+interrupted evaluation resumes where it stopped (``evaluation.json`` keeps a folder to one ``--seed``,
+``--env-kwargs`` and model file per method); a run that crashes is written to ``errors.csv`` and the others go on.
+Learned methods come from the model files given with ``--models``; a method without one is skipped, never replaced.
+A learned method can run with more than one model file, as variants ``METHOD:TAG`` (``--models compass=a.zip
+compass:seed11=b.zip --methods compass compass:seed11``). Outputs, all in ``--out``: ``runs.csv``, ``table1.md``
+(the paper's Table I layout), ``table2.md`` (ablations), ``comparison.md`` (COMPASS against each method at the
+default setting: means, standard errors and paired differences), ``fig3_uncertainty.png`` (Avg Unc over mission
+time), ``fig1_episode.png`` (one episode).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -78,6 +81,10 @@ LABELS = {
     "coverage": "Coverage",
     "random": "Random",
 }
+# A learned method can be evaluated with several model files (training seeds, checkpoints) side by side: each extra
+# one is a variant "METHOD:TAG" (e.g. compass:seed11), its own method in runs.csv and the tables.
+VARIANT_SEPARATOR = ":"
+VARIANT_TAG = re.compile(r"[A-Za-z0-9_.-]+")
 # Table I's metrics: (column, label, True when lower is better).
 TABLE1_METRICS = (
     ("avg_unc", "Avg Unc", True),
@@ -95,6 +102,25 @@ RESULT_COLUMNS = (
 KEY_COLUMNS = ("method", "n_nodes", "n_agents", "n_targets", "budget", "run")
 # What a folder's runs were made with besides their keys (see check_folder_record).
 FOLDER_RECORD = "evaluation.json"
+
+
+def base_method(name: str) -> str:
+    """The method a name stands for: ``compass`` for ``compass`` and for its variant ``compass:seed11``."""
+    return name.partition(VARIANT_SEPARATOR)[0]
+
+
+def is_method_name(name: str) -> bool:
+    """A method of ``METHODS``, or a variant ``METHOD:TAG`` of a learned one."""
+    method, sep, tag = name.partition(VARIANT_SEPARATOR)
+    if not sep:
+        return method in METHODS
+    return method in LEARNED_METHODS and VARIANT_TAG.fullmatch(tag) is not None
+
+
+def method_label(name: str) -> str:
+    """The name shown in tables and figures: the method's label, with a variant's tag in brackets."""
+    method, sep, tag = name.partition(VARIANT_SEPARATOR)
+    return LABELS[method] + (f" [{tag}]" if sep else "")
 
 
 @dataclass(frozen=True)
@@ -117,7 +143,7 @@ class RunSpec:
     def env_kwargs(self) -> dict[str, Any]:
         """The keywords of the run's env: the shared ``--env-kwargs``, the method's own and the setting's size."""
         size = dict(n_nodes=self.n_nodes, n_agents=self.n_agents, n_targets=self.n_targets, budget=self.budget)
-        return {**dict(self.extra_env_kwargs), **METHOD_ENV_KWARGS.get(self.method, {}), **size}
+        return {**dict(self.extra_env_kwargs), **METHOD_ENV_KWARGS.get(base_method(self.method), {}), **size}
 
 
 @functools.cache
@@ -215,7 +241,7 @@ def _parse_row(row: dict[str, str | None]) -> dict[str, Any] | None:
         parsed["unc_over_time"] = np.array([float(u) for u in row["unc_over_time"].split()])
     except ValueError:
         return None
-    if parsed["method"] not in METHODS or len(parsed["unc_over_time"]) != parsed["budget"] + 1:
+    if not is_method_name(parsed["method"]) or len(parsed["unc_over_time"]) != parsed["budget"] + 1:
         return None
     return parsed
 
@@ -251,8 +277,11 @@ def parse_models(pairs: list[str] | None) -> dict[str, str]:
         method, sep, path = pair.partition("=")
         if not sep:
             raise ValueError(f"--models takes METHOD=PATH, got {pair!r}")
-        if method not in LEARNED_METHODS:
-            raise ValueError(f"--models: {method!r} is not a learned method; learned methods: {list(LEARNED_METHODS)}")
+        if not is_method_name(method) or base_method(method) not in LEARNED_METHODS:
+            raise ValueError(
+                f"--models: {method!r} is not a learned method; learned methods: {list(LEARNED_METHODS)}, or "
+                f"METHOD{VARIANT_SEPARATOR}TAG with a TAG of letters, digits, '_', '.' or '-' for another model"
+            )
         models[method] = path
     return models
 
@@ -262,9 +291,12 @@ def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpe
     from compass_sb3.envs import persistent_monitoring_v0
     from compass_sb3.policies import CompassPolicy
 
-    unknown = [m for m in methods if m not in METHODS]
+    unknown = [m for m in methods if not is_method_name(m)]
     if unknown:
-        raise ValueError(f"unknown method(s) {unknown}; methods: {list(METHODS)}")
+        raise ValueError(
+            f"unknown method(s) {unknown}; methods: {list(METHODS)}, or METHOD{VARIANT_SEPARATOR}TAG (a learned "
+            "METHOD, a TAG of letters, digits, '_', '.' or '-') for another model of a learned method"
+        )
     unused = sorted(set(models) - set(methods))
     if unused:
         raise ValueError(f"--models names {unused}, which --methods does not include")
@@ -287,9 +319,10 @@ def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpe
         model = _load_model(str(path))
         if not isinstance(model.policy, CompassPolicy):
             raise ValueError(f"--models {method}: {path} holds a {type(model.policy).__name__}, not a CompassPolicy")
-        switches = {name: getattr(model.policy, name) for name in METHOD_SWITCHES[method]}
-        if switches != METHOD_SWITCHES[method]:
-            raise ValueError(f"--models {method}: {path} is a policy with {switches}, not {METHOD_SWITCHES[method]}")
+        expected = METHOD_SWITCHES[base_method(method)]
+        switches = {name: getattr(model.policy, name) for name in expected}
+        if switches != expected:
+            raise ValueError(f"--models {method}: {path} is a policy with {switches}, not {expected}")
         if {model.policy.layout.n_slots} != n_slots:
             raise ValueError(
                 f"--models {method}: {path} reads {model.policy.layout.n_slots} history slots, the envs give "
@@ -377,7 +410,7 @@ def table1(rows: list[dict[str, Any]], methods: list[str], nodes: list[int], age
            default_nodes: int, with_std: bool) -> str:  # fmt: skip
     """The paper's Table I: metrics x K rows, method x M columns, the best of each column group in bold."""
     rows = [row for row in rows if row["run"] < runs]
-    header = "| Metric | K | " + " | ".join(f"{LABELS[m]} M={a}" for m in methods for a in agents) + " |"
+    header = "| Metric | K | " + " | ".join(f"{method_label(m)} M={a}" for m in methods for a in agents) + " |"
     lines = [header, "|---|---|" + "---:|" * (len(methods) * len(agents))]
     for name, label, lower_is_better in (*TABLE1_METRICS, ("inference_ms", "Inference Time (ms)", True)):
         for n_nodes in nodes if name != "inference_ms" else [default_nodes]:
@@ -403,7 +436,11 @@ def table1(rows: list[dict[str, Any]], methods: list[str], nodes: list[int], age
 def table2(rows: list[dict[str, Any]], n_nodes: int, n_agents: int, runs: int, with_std: bool) -> str:
     """The paper's Table II: the full model and its ablations at the default setting."""
     rows = [row for row in rows if row["run"] < runs and row["n_nodes"] == n_nodes and row["n_agents"] == n_agents]
-    present = [m for m in ABLATIONS if _select(rows, method=m)]
+    in_rows = {row["method"] for row in rows}
+    # the ablations in the paper's order, each followed by its variants
+    present = sorted(
+        (m for m in in_rows if base_method(m) in ABLATIONS), key=lambda m: (ABLATIONS.index(base_method(m)), m)
+    )
     lines = ["| Variant | " + " | ".join(label for _, label, _ in TABLE2_METRICS) + " |", "|---|" + "---:|" * 3]
     best = {}
     for name, _, lower in TABLE2_METRICS:
@@ -414,7 +451,8 @@ def table2(rows: list[dict[str, Any]], n_nodes: int, n_agents: int, runs: int, w
         selected = _select(rows, method=m)
         cells = [_cell(*_mean_std(selected, name), with_std, 1 if "visits" in name else 2, best.get(name) == m)
                  for name, _, _ in TABLE2_METRICS]  # fmt: skip
-        lines.append(f"| {'Full COMPASS' if m == 'compass' else LABELS[m]} | " + " | ".join(cells) + " |")
+        variant = f"Full {method_label(m)}" if base_method(m) == "compass" else method_label(m)
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -441,15 +479,14 @@ def comparison(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_a
             values = np.array([row[name] for row in selected])
             cell = f"{values.mean():.3f} ± {values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0:.3f}"
             if method == "compass":
-                lines.append(f"| {label} | {LABELS[method]} | {len(values)} | {cell} | | |")
+                lines.append(f"| {label} | {method_label(method)} | {len(values)} | {cell} | | |")
                 continue
             delta = np.array([row[name] - reference[row["run"]][name] for row in selected if row["run"] in reference])
             se = delta.std(ddof=1) / np.sqrt(len(delta)) if len(delta) > 1 else float("nan")
             margin = delta.mean() if lower_is_better else -delta.mean()
             verdict = "yes, > 2 SE" if margin > 2 * se else "yes, > 1 SE" if margin > se else "no"
-            lines.append(
-                f"| {label} | {LABELS[method]} | {len(values)} | {cell} | {delta.mean():+.3f} ± {se:.3f} | {verdict} |"
-            )
+            difference = f"{delta.mean():+.3f} ± {se:.3f}"
+            lines.append(f"| {label} | {method_label(method)} | {len(values)} | {cell} | {difference} | {verdict} |")
     return "\n".join(lines) + "\n"
 
 
@@ -468,7 +505,7 @@ def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agen
         curves = np.stack(series)
         mean, std = curves.mean(0), curves.std(0)
         steps = np.arange(len(mean))
-        ax.plot(steps, mean, label=f"{LABELS[method]} ({len(series)} runs)")
+        ax.plot(steps, mean, label=f"{method_label(method)} ({len(series)} runs)")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
     ax.set_xlabel("decision step")
     ax.set_ylabel("Avg Unc (GP std near the targets)")
@@ -499,7 +536,7 @@ def figure1(method: str, model_path: str | None, spec: RunSpec, path: Path) -> N
     fig = Figure(figsize=(6, 6), dpi=100)
     FigureCanvasAgg(fig)
     scene = env.scene()
-    scene.title = f"{LABELS[method]}: {scene.title}"
+    scene.title = f"{method_label(method)}: {scene.title}"
     draw(scene, fig)
     env.close()
     _save_figure(fig, path)
@@ -560,9 +597,18 @@ def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="compass eval", description="The paper's tables and figures.")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), help=f"methods, of {list(METHODS)}")
     parser.add_argument(
-        "--models", nargs="+", default=None, metavar="METHOD=PATH", help="model files of learned methods"
+        "--methods",
+        nargs="+",
+        default=list(METHODS),
+        help=f"methods, of {list(METHODS)}, and variants METHOD:TAG of learned ones",
+    )
+    parser.add_argument(
+        "--models",
+        nargs="+",
+        default=None,
+        metavar="METHOD=PATH",
+        help="model files of learned methods (METHOD may be a variant METHOD:TAG)",
     )
     parser.add_argument("--nodes", nargs="+", type=int, default=[100, 200, 400], help="graph sizes K")
     parser.add_argument("--agents", nargs="+", type=int, default=[2, 3, 5], help="team sizes M")

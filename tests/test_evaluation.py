@@ -304,10 +304,15 @@ def bad_models(tmp_path_factory) -> dict[str, str]:
         (["--methods", "random", "--budget", "0"], "budget must be"),
         (["--methods", "random", "--default-setting", "50", "2"], "--default-setting \\[50, 2\\] is not in"),
         (["--methods", "compass"], "no method to evaluate"),
+        (["--methods", "random:x"], "unknown method.*'random:x'.*METHOD:TAG"),
+        (["--models", "random:x=x.zip"], "'random:x' is not a learned method"),
+        (["--models", "compass:a/b=x.zip"], "'compass:a/b' is not a learned method.*TAG of letters"),
+        (["--methods", "compass:np", "--models", "compass:np={no_presence}"], "--models compass:np: .* is a policy"),
     ],
     ids=["unknown-method", "models-not-learned", "models-no-equals", "models-missing-file", "models-other-targets",
          "models-not-compass", "models-corrupt", "agents-over-nodes", "budget-zero", "default-setting-off-grid",
-         "nothing-to-run"],
+         "nothing-to-run", "variant-of-heuristic", "models-variant-of-heuristic", "models-variant-bad-tag",
+         "models-variant-other-architecture"],
 )  # fmt: skip
 def test_bad_input_fails_before_any_run(extra, message, models, bad_models, tmp_path):
     paths = {**models, **bad_models}
@@ -482,6 +487,33 @@ def test_stamp_star_no_comm_runs_without_communication(tmp_path):
     spec = ev.RunSpec("stamp_star_no_comm", 30, 2, 2, 10, 0, 100_000, (("communication", "shared"),))
     assert spec.env_kwargs()["communication"] == "none"
     assert "communication" not in ev.RunSpec("stamp_star", 30, 2, 2, 10, 0, 100_000).env_kwargs()
+
+
+def test_variants_run_their_own_model_files_as_methods_of_their_own(models, tmp_path):
+    """``METHOD:TAG`` is a second model of a learned method: its own rows, labels and paired difference."""
+    out = tmp_path / "out"
+    variants = {"compass:same": models["compass"], "no_presence:again": models["no_presence"]}
+    evaluate(out, methods=["compass", "no_presence", *variants, "random"], models={**models, **variants},
+             grid=[*SMALL[:-7], "--runs", "2", "--fig3-runs", "0", "--default-setting", "30", "2"])  # fmt: skip
+    rows = without_timing(raw_rows(out / "runs.csv"))
+    by_method = {m: [{k: v for k, v in r.items() if k != "method"} for r in rows if r["method"] == m]
+                 for m in ("compass", "compass:same", "no_presence", "no_presence:again", "random")}  # fmt: skip
+    assert all(len(v) == 2 for v in by_method.values())
+    # The same model file on the same episodes plays the same moves (each run seeds torch), so a variant differs
+    # from its method only by the model file it was given.
+    assert sorted(by_method["compass:same"], key=str) == sorted(by_method["compass"], key=str)
+    assert sorted(by_method["no_presence:again"], key=str) == sorted(by_method["no_presence"], key=str)
+    assert by_method["compass"] != by_method["no_presence"]
+    table2 = (out / "table2.md").read_text().splitlines()[2:]
+    assert [cells_of(line)[0] for line in table2] == [
+        "Full COMPASS", "Full COMPASS [same]", "No PresenceInfo", "No PresenceInfo [again]"
+    ]  # fmt: skip
+    comparison = {(cells_of(line)[0], cells_of(line)[1]): cells_of(line)[2:]
+                  for line in (out / "comparison.md").read_text().splitlines() if "|" in line}  # fmt: skip
+    assert comparison[("Avg Unc", "COMPASS [same]")][2] == "+0.000 ± 0.000"
+    assert comparison[("Avg Unc", "No PresenceInfo [again]")][2] == comparison[("Avg Unc", "No PresenceInfo")][2]
+    assert "COMPASS [same] M=2" in (out / "table1.md").read_text()
+    assert set(json.loads((out / ev.FOLDER_RECORD).read_text())["models"]) == {"compass", "no_presence", *variants}
 
 
 def test_a_folder_keeps_its_seed_and_model_files(models, tmp_path):

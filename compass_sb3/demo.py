@@ -8,8 +8,8 @@
    per training run, named as its experiment folder: ``PersistentMonitoringTiny-v0_1``, ``_2``, ...);
 2. evaluates the shipped COMPASS model (``models/compass_k200_m3.zip``, trained at the paper's setting; see
    ``models/README.md``) against the same baselines at the paper's default setting (K=200, M=3, N=8, B=30) with
-   ``compass eval``, writing ``runs.csv``, ``table1.md``, ``table2.md``, ``fig3_uncertainty.png`` and
-   ``fig1_episode.png`` to ``<out>/eval``;
+   ``compass eval``, writing ``runs.csv``, ``evaluation.json``, ``table1.md``, ``table2.md``, ``comparison.md``,
+   ``fig3_uncertainty.png`` and ``fig1_episode.png`` to ``<out>/eval``;
 3. prints both tables.
 """
 

@@ -495,7 +495,7 @@ def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agen
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6, 4), dpi=120)
+    fig = Figure(figsize=(8, 4), dpi=120)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     for method in methods:
@@ -511,7 +511,8 @@ def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agen
     ax.set_ylabel("Avg Unc (GP std near the targets)")
     ax.set_title(f"Average uncertainty over mission time (K={n_nodes}, M={n_agents})")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    # beside the axes: with ten methods a legend inside covers the bands
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     _save_figure(fig, path)
 

@@ -12,9 +12,9 @@ interrupted evaluation resumes where it stopped (``evaluation.json`` keeps a fol
 Learned methods come from the model files given with ``--models``; a method without one is skipped, never replaced.
 A learned method can run with more than one model file, as variants ``METHOD:TAG`` (``--models compass=a.zip
 compass:seed11=b.zip --methods compass compass:seed11``). Outputs, all in ``--out``: ``runs.csv``, ``table1.md``
-(the paper's Table I layout), ``table2.md`` (ablations), ``comparison.md`` (COMPASS against each method at the
-default setting: means, standard errors and paired differences), ``fig3_uncertainty.png`` (Avg Unc over mission
-time), ``fig1_episode.png`` (one episode).
+(the paper's Table I layout), ``table2.md`` (ablations), ``comparison.md`` (COMPASS, or the method of
+``--reference``, against each method at the default setting: means, standard errors and paired differences),
+``fig3_uncertainty.png`` (Avg Unc over mission time), ``fig1_episode.png`` (one episode).
 """
 
 from __future__ import annotations
@@ -456,32 +456,37 @@ def table2(rows: list[dict[str, Any]], n_nodes: int, n_agents: int, runs: int, w
     return "\n".join(lines) + "\n"
 
 
-def comparison(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agents: int) -> str:
-    """COMPASS against every other method at one setting: means ± standard errors and paired differences.
+def comparison(
+    rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agents: int, reference: str = "compass"
+) -> str:
+    """One method (COMPASS by default) against every other at one setting: means ± SEs and paired differences.
 
     Runs are paired by their index (every method met the same episodes), so the standard error of a difference is
-    that of the per-run differences. The last column says whether COMPASS is better by more than two standard errors
-    of the difference, by more than one, or not.
+    that of the per-run differences. The last column says whether the reference is better by more than two standard
+    errors of the difference, by more than one, or not.
     """
     rows = _select(rows, n_nodes=n_nodes, n_agents=n_agents)
-    reference = {row["run"]: row for row in _select(rows, method="compass")}
-    others = [m for m in methods if m != "compass" and _select(rows, method=m)]
-    if not reference or not others:
+    reference_runs = {row["run"]: row for row in _select(rows, method=reference)}
+    others = [m for m in methods if m != reference and _select(rows, method=m)]
+    if not reference_runs or not others:
         return ""
-    lines = [f"K={n_nodes}, M={n_agents}: mean ± standard error; Δ = method - COMPASS over the paired runs", ""]
+    name_shown = method_label(reference)
+    lines = [f"K={n_nodes}, M={n_agents}: mean ± standard error; Δ = method - {name_shown} over the paired runs", ""]
     lines += [
-        "| Metric | Method | runs | mean ± SE | Δ ± SE | COMPASS better |",
+        f"| Metric | Method | runs | mean ± SE | Δ ± SE | {name_shown} better |",
         "|---|---|---:|---:|---:|---|",
     ]
     for name, label, lower_is_better in COMPARISON_METRICS:
-        for method in ("compass", *others):
+        for method in (reference, *others):
             selected = _select(rows, method=method)
             values = np.array([row[name] for row in selected])
             cell = f"{values.mean():.3f} ± {values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0:.3f}"
-            if method == "compass":
+            if method == reference:
                 lines.append(f"| {label} | {method_label(method)} | {len(values)} | {cell} | | |")
                 continue
-            delta = np.array([row[name] - reference[row["run"]][name] for row in selected if row["run"] in reference])
+            delta = np.array(
+                [row[name] - reference_runs[row["run"]][name] for row in selected if row["run"] in reference_runs]
+            )
             se = delta.std(ddof=1) / np.sqrt(len(delta)) if len(delta) > 1 else float("nan")
             margin = delta.mean() if lower_is_better else -delta.mean()
             verdict = "yes, > 2 SE" if margin > 2 * se else "yes, > 1 SE" if margin > se else "no"
@@ -588,7 +593,10 @@ def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str
         args.out / "table1.md", table1(rows, methods, args.nodes, args.agents, args.runs, default_nodes, args.std)
     )
     write_text_atomic(args.out / "table2.md", table2(rows, default_nodes, default_agents, args.runs, args.std))
-    write_text_atomic(args.out / "comparison.md", comparison(rows, methods, default_nodes, default_agents))
+    write_text_atomic(
+        args.out / "comparison.md",
+        comparison(rows, methods, default_nodes, default_agents, args.reference or "compass"),
+    )
     figure3(rows, methods, default_nodes, default_agents, args.out / "fig3_uncertainty.png")
     shown = "compass" if "compass" in methods else methods[0]
     extra = tuple(sorted(shared_env_kwargs(args).items()))
@@ -624,6 +632,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=100_000, help="seed of run 0 (run r uses seed + r)")
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
     parser.add_argument("--workers", type=positive_int, default=2, help="worker processes")
+    parser.add_argument("--reference", default=None, metavar="METHOD",
+                        help="the method comparison.md compares every other against (default: compass)")  # fmt: skip
     parser.add_argument("--std", action="store_true", help="tables show mean ± std")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -640,6 +650,8 @@ def main(argv: list[str] | None = None) -> None:
         methods = check_plan(args.methods, models, probe)
         if not methods:
             raise ValueError("no method to evaluate")
+        if args.reference is not None and args.reference not in methods:
+            raise ValueError(f"--reference {args.reference!r} is not one of the methods to evaluate {methods}")
     except ValueError as error:
         raise SystemExit(f"compass eval: error: {error}") from None
     args.out.mkdir(parents=True, exist_ok=True)

@@ -308,11 +308,12 @@ def bad_models(tmp_path_factory) -> dict[str, str]:
         (["--models", "random:x=x.zip"], "'random:x' is not a learned method"),
         (["--models", "compass:a/b=x.zip"], "'compass:a/b' is not a learned method.*TAG of letters"),
         (["--methods", "compass:np", "--models", "compass:np={no_presence}"], "--models compass:np: .* is a policy"),
+        (["--methods", "random", "auction", "--reference", "coverage"], "--reference 'coverage' is not one of"),
     ],
     ids=["unknown-method", "models-not-learned", "models-no-equals", "models-missing-file", "models-other-targets",
          "models-not-compass", "models-corrupt", "agents-over-nodes", "budget-zero", "default-setting-off-grid",
          "nothing-to-run", "variant-of-heuristic", "models-variant-of-heuristic", "models-variant-bad-tag",
-         "models-variant-other-architecture"],
+         "models-variant-other-architecture", "reference-not-evaluated"],
 )  # fmt: skip
 def test_bad_input_fails_before_any_run(extra, message, models, bad_models, tmp_path):
     paths = {**models, **bad_models}
@@ -443,6 +444,16 @@ def test_comparison_pairs_the_runs_and_grades_the_differences():
     # The unpaired spread of the episodes (std of base, about 0.15) would hide a 0.05 shift; the pairing shows it.
     assert float(table[("Avg Unc", "Auction")][2].split(" ± ")[1]) < 0.01
     assert ev.comparison([r for r in rows if r["method"] != "compass"], list(shifts), 200, 3) == ""
+    # Another reference: every difference is taken against it, and the verdict says whether it is the better one.
+    text = ev.comparison(rows, ["compass", "auction", "random", "coverage"], 200, 3, reference="coverage")
+    assert "| Coverage better |" in text and "Δ = method - Coverage" in text
+    table = {(cells_of(line)[0], cells_of(line)[1]): cells_of(line)[2:] for line in text.splitlines() if "|" in line}
+    assert table[("Avg Unc", "Coverage")][2:] == ["", ""]
+    coverage = np.array([r["avg_unc"] for r in rows if r["method"] == "coverage" and r["n_nodes"] == 200])
+    differences = base - coverage
+    expected = f"{differences.mean():+.3f} ± {differences.std(ddof=1) / np.sqrt(20):.3f}"
+    assert table[("Avg Unc", "COMPASS")][2:] == [expected, "yes, > 2 SE"]  # Coverage's shift is -0.05: it is better
+    assert table[("Avg Unc", "Auction")][3] == table[("Min Visits", "Auction")][3] == "yes, > 2 SE"
 
 
 # --------------------------------------------------------------------------------------------- figures

@@ -510,8 +510,11 @@ def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agen
         curves = np.stack(series)
         mean, std = curves.mean(0), curves.std(0)
         steps = np.arange(len(mean))
-        ax.plot(steps, mean, label=f"{method_label(method)} ({len(series)} runs)")
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        # one colour per method of METHODS (ten, as in matplotlib's cycle); a variant dashed in its method's colour
+        color = f"C{METHODS.index(base_method(method))}"
+        linestyle = "--" if method != base_method(method) else "-"
+        ax.plot(steps, mean, color=color, linestyle=linestyle, label=f"{method_label(method)} ({len(series)} runs)")
+        ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2)
     ax.set_xlabel("decision step")
     ax.set_ylabel("Avg Unc (GP std near the targets)")
     ax.set_title(f"Average uncertainty over mission time (K={n_nodes}, M={n_agents})")

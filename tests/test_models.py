@@ -15,6 +15,7 @@ SHIPPED = MODELS / "compass_k200_m3.zip"
 # Every trained model of the model cards and the method whose architecture switches it must have.
 TRAINED_MODELS = {
     "compass_k200_m3.zip": "compass",
+    "compass_seed11_k200_m3.zip": "compass",
     "no_presence_k200_m3.zip": "no_presence",
     "stamp_star_k200_m3.zip": "stamp_star",
     "stamp_star_no_communication_k200_m3.zip": "stamp_star_no_comm",

@@ -510,7 +510,8 @@ def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agen
         curves = np.stack(series)
         mean, std = curves.mean(0), curves.std(0)
         steps = np.arange(len(mean))
-        # one colour per method of METHODS (ten, as in matplotlib's cycle); a variant dashed in its method's colour
+        # one colour per method of METHODS (ten: matplotlib's cycle, which wraps after C9); a variant dashed in its
+        # method's colour
         color = f"C{METHODS.index(base_method(method))}"
         linestyle = "--" if method != base_method(method) else "-"
         ax.plot(steps, mean, color=color, linestyle=linestyle, label=f"{method_label(method)} ({len(series)} runs)")
@@ -654,6 +655,10 @@ def main(argv: list[str] | None = None) -> None:
         if not methods:
             raise ValueError("no method to evaluate")
         if args.reference is not None and args.reference not in methods:
+            if args.reference in args.methods:
+                raise ValueError(
+                    f"--reference {args.reference!r} has no model file (give --models {args.reference}=PATH)"
+                )
             raise ValueError(f"--reference {args.reference!r} is not one of the methods to evaluate {methods}")
     except ValueError as error:
         raise SystemExit(f"compass eval: error: {error}") from None

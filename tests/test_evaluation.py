@@ -309,11 +309,12 @@ def bad_models(tmp_path_factory) -> dict[str, str]:
         (["--models", "compass:a/b=x.zip"], "'compass:a/b' is not a learned method.*TAG of letters"),
         (["--methods", "compass:np", "--models", "compass:np={no_presence}"], "--models compass:np: .* is a policy"),
         (["--methods", "random", "auction", "--reference", "coverage"], "--reference 'coverage' is not one of"),
+        (["--methods", "compass", "random", "--reference", "compass"], "--reference 'compass' has no model file"),
     ],
     ids=["unknown-method", "models-not-learned", "models-no-equals", "models-missing-file", "models-other-targets",
          "models-not-compass", "models-corrupt", "agents-over-nodes", "budget-zero", "default-setting-off-grid",
          "nothing-to-run", "variant-of-heuristic", "models-variant-of-heuristic", "models-variant-bad-tag",
-         "models-variant-other-architecture", "reference-not-evaluated"],
+         "models-variant-other-architecture", "reference-not-evaluated", "reference-without-model"],
 )  # fmt: skip
 def test_bad_input_fails_before_any_run(extra, message, models, bad_models, tmp_path):
     paths = {**models, **bad_models}
@@ -525,6 +526,17 @@ def test_variants_run_their_own_model_files_as_methods_of_their_own(models, tmp_
     assert comparison[("Avg Unc", "No PresenceInfo [again]")][2] == comparison[("Avg Unc", "No PresenceInfo")][2]
     assert "COMPASS [same] M=2" in (out / "table1.md").read_text()
     assert set(json.loads((out / ev.FOLDER_RECORD).read_text())["models"]) == {"compass", "no_presence", *variants}
+    # Again with the variant as the reference: no new runs, and every difference is taken against the variant.
+    grid = [*SMALL[:-7], "--runs", "2", "--fig3-runs", "0", "--default-setting", "30", "2"]
+    printed = evaluate(out, "--reference", "compass:same", methods=["compass", "no_presence", *variants, "random"],
+                       models={**models, **variants}, grid=grid)  # fmt: skip
+    assert "running 0" in printed
+    text = (out / "comparison.md").read_text()
+    assert "| COMPASS [same] better |" in text
+    against_variant = {(cells_of(line)[0], cells_of(line)[1]): cells_of(line)[2:] for line in text.splitlines()
+                       if "|" in line}  # fmt: skip
+    assert against_variant[("Avg Unc", "COMPASS")][2] == "+0.000 ± 0.000"
+    assert against_variant[("Avg Unc", "No PresenceInfo")][2] == comparison[("Avg Unc", "No PresenceInfo")][2]
 
 
 def test_a_folder_keeps_its_seed_and_model_files(models, tmp_path):

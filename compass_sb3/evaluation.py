@@ -512,8 +512,9 @@ def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agen
         steps = np.arange(len(mean))
         # one colour per method of METHODS (ten: matplotlib's cycle, which wraps after C9); a variant dashed in its
         # method's colour
-        color = f"C{METHODS.index(base_method(method))}"
-        linestyle = "--" if method != base_method(method) else "-"
+        base = base_method(method)
+        color = f"C{METHODS.index(base)}"
+        linestyle = "-" if method == base else "--"
         ax.plot(steps, mean, color=color, linestyle=linestyle, label=f"{method_label(method)} ({len(series)} runs)")
         ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2)
     ax.set_xlabel("decision step")

@@ -505,8 +505,8 @@ def test_variants_run_their_own_model_files_as_methods_of_their_own(models, tmp_
     """``METHOD:TAG`` is a second model of a learned method: its own rows, labels and paired difference."""
     out = tmp_path / "out"
     variants = {"compass:same": models["compass"], "no_presence:again": models["no_presence"]}
-    evaluate(out, methods=["compass", "no_presence", *variants, "random"], models={**models, **variants},
-             grid=[*SMALL[:-7], "--runs", "2", "--fig3-runs", "0", "--default-setting", "30", "2"])  # fmt: skip
+    grid = [*SMALL[:-7], "--runs", "2", "--fig3-runs", "0", "--default-setting", "30", "2"]
+    evaluate(out, methods=["compass", "no_presence", *variants, "random"], models={**models, **variants}, grid=grid)
     rows = without_timing(raw_rows(out / "runs.csv"))
     by_method = {m: [{k: v for k, v in r.items() if k != "method"} for r in rows if r["method"] == m]
                  for m in ("compass", "compass:same", "no_presence", "no_presence:again", "random")}  # fmt: skip
@@ -527,7 +527,6 @@ def test_variants_run_their_own_model_files_as_methods_of_their_own(models, tmp_
     assert "COMPASS [same] M=2" in (out / "table1.md").read_text()
     assert set(json.loads((out / ev.FOLDER_RECORD).read_text())["models"]) == {"compass", "no_presence", *variants}
     # Again with the variant as the reference: no new runs, and every difference is taken against the variant.
-    grid = [*SMALL[:-7], "--runs", "2", "--fig3-runs", "0", "--default-setting", "30", "2"]
     printed = evaluate(out, "--reference", "compass:same", methods=["compass", "no_presence", *variants, "random"],
                        models={**models, **variants}, grid=grid)  # fmt: skip
     assert "running 0" in printed

@@ -30,10 +30,12 @@ TEAM_KEYS = ("node_history", "history_mask", "node_graph", "graph_neighbors")
 class CompassNetwork(nn.Module):
     """One encoder with its actor and critic heads (one per agent when parameters are not shared)."""
 
-    def __init__(self, layout: ObservationLayout, encoder_kwargs: dict[str, Any], state_size: int) -> None:
+    def __init__(
+        self, layout: ObservationLayout, encoder_kwargs: dict[str, Any], state_size: int, n_agent_embeddings: int
+    ) -> None:
         super().__init__()
         self.encoder = SpatioTemporalEncoder(layout, **encoder_kwargs)
-        self.actor = NeighbourAttentionActor(encoder_kwargs["d_model"])
+        self.actor = NeighbourAttentionActor(encoder_kwargs["d_model"], n_agent_embeddings)
         self.critic = ValueHead(encoder_kwargs["d_model"], state_size)
 
 
@@ -54,6 +56,9 @@ class CompassPolicy(ActorCriticPolicy):
     :param temporal_attention: attention over the history ("No TemporalAttn" ablation: False, uniform average)
     :param share_parameters: one network for all agents (STAMP*: False, one network per agent)
     :param centralized_critic: feed the env's ``state`` to the critic (STAMP*: False)
+    :param agent_embedding: add a learned embedding of the agent's index to the actor's query (ours, not in the
+        paper: agents of one shared network can then prefer different moves; in teams larger than the trained one,
+        agents reuse the embeddings, index modulo M)
     :param use_sde: must be False (passed by SB3's on-policy algorithms)
     :param optimizer_class: optimizer
     :param optimizer_kwargs: optimizer keywords, excluding the learning rate
@@ -74,6 +79,7 @@ class CompassPolicy(ActorCriticPolicy):
         temporal_attention: bool = True,
         share_parameters: bool = True,
         centralized_critic: bool = True,
+        agent_embedding: bool = False,
         use_sde: bool = False,
         optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -92,7 +98,8 @@ class CompassPolicy(ActorCriticPolicy):
             raise ValueError("use_sde must be False: CompassPolicy acts in a discrete action space")
         switches = {"presence": presence, "nearest_agent_distance": nearest_agent_distance,
                     "spatial_attention": spatial_attention, "temporal_attention": temporal_attention,
-                    "share_parameters": share_parameters, "centralized_critic": centralized_critic}  # fmt: skip
+                    "share_parameters": share_parameters, "centralized_critic": centralized_critic,
+                    "agent_embedding": agent_embedding}  # fmt: skip
         for name, value in switches.items():
             require(name, value, isinstance(value, bool), "True or False")
         self.d_model = d_model
@@ -105,6 +112,7 @@ class CompassPolicy(ActorCriticPolicy):
         self.temporal_attention = temporal_attention
         self.share_parameters = share_parameters
         self.centralized_critic = centralized_critic
+        self.agent_embedding = agent_embedding
         super().__init__(
             observation_space,
             action_space,
@@ -130,8 +138,9 @@ class CompassPolicy(ActorCriticPolicy):
         encoder_kwargs = self._encoder_kwargs()
         state_size = self.layout.state_size if self.centralized_critic else 0
         n_networks = 1 if self.share_parameters else self.layout.n_agents
+        n_agent_embeddings = self.layout.n_agents if self.agent_embedding else 0
         self.networks = nn.ModuleList(
-            CompassNetwork(self.layout, encoder_kwargs, state_size) for _ in range(n_networks)
+            CompassNetwork(self.layout, encoder_kwargs, state_size, n_agent_embeddings) for _ in range(n_networks)
         )
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
@@ -145,6 +154,7 @@ class CompassPolicy(ActorCriticPolicy):
             **self._encoder_kwargs(),
             share_parameters=self.share_parameters,
             centralized_critic=self.centralized_critic,
+            agent_embedding=self.agent_embedding,
         )
         return data
 

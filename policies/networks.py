@@ -197,17 +197,23 @@ class NeighbourAttentionActor(nn.Module):
     """Single-head attention of the agent's node over its neighbours; the scores are the move logits.
 
     :param d_model: embedding size
+    :param n_agent_embeddings: with a positive count, a learned embedding of the agent's index (modulo the count) is
+        added to the query, so that agents on one node can prefer different moves (0: none, as in the paper)
     """
 
-    def __init__(self, d_model: int) -> None:
+    def __init__(self, d_model: int, n_agent_embeddings: int = 0) -> None:
         super().__init__()
         self.query = nn.Linear(d_model, d_model, bias=False)
         self.key = nn.Linear(d_model, d_model, bias=False)
+        self.agent_embedding = nn.Embedding(n_agent_embeddings, d_model) if n_agent_embeddings else None
         self.scale = d_model**-0.5
 
     def forward(self, nodes: torch.Tensor, obs: dict[str, torch.Tensor], group: int = 1) -> torch.Tensor:
         """(B, A) logits, ``MASKED_LOGIT`` on the moves the action mask forbids (``group``: see ``gather_nodes``)."""
         here = gather_nodes(nodes, obs["agent_node"], group)  # (B, 1, d)
+        if self.agent_embedding is not None:
+            agent_index = obs["agent_id"].long().reshape(-1) % self.agent_embedding.num_embeddings
+            here = here + self.agent_embedding(agent_index).unsqueeze(1)
         neighbours = gather_nodes(nodes, obs["neighbors"], group)  # (B, A, d)
         scores = (self.query(here) * self.key(neighbours)).sum(-1) * self.scale
         logits = LOGIT_CLIP * torch.tanh(scores)

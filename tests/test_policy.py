@@ -99,9 +99,13 @@ def test_groups_that_differ_are_not_merged(vec_env, batch):
         dict(spatial_attention=False),
         dict(temporal_attention=False),
         dict(share_parameters=False, centralized_critic=False),
+        dict(agent_embedding=True),
     ],
-    ids=["no-presence", "no-presence-distance", "no-spatial-attention", "no-temporal-attention", "stamp-star"],
-)
+    ids=[
+        "no-presence", "no-presence-distance", "no-spatial-attention", "no-temporal-attention", "stamp-star",
+        "agent-embedding",
+    ],
+)  # fmt: skip
 def test_ablations_build_and_give_valid_distributions(vec_env, batch, variant):
     policy = make_policy(vec_env, **variant)
     with torch.no_grad():
@@ -126,6 +130,20 @@ def test_unshared_parameters_give_each_agent_its_own_network(vec_env, batch):
     assert not torch.allclose(logits[rows_of_1], changed[rows_of_1])
 
 
+@pytest.mark.parametrize("agent_embedding", [False, True])
+def test_only_an_agent_embedding_lets_the_agent_index_change_the_moves(vec_env, batch, agent_embedding):
+    policy = make_policy(vec_env, agent_embedding=agent_embedding)
+    agent_id = batch["agent_id"]
+    with torch.no_grad():
+        logits, values = policy.logits_and_values(batch)
+        swapped, swapped_values = policy.logits_and_values(with_key(batch, "agent_id", (agent_id + 1) % 3))
+        wrapped, _ = policy.logits_and_values(with_key(batch, "agent_id", agent_id + SMALL["n_agents"]))
+    torch.testing.assert_close(values, swapped_values, rtol=0, atol=0)  # the critic does not read the index
+    torch.testing.assert_close(logits, wrapped, rtol=0, atol=0)  # indices beyond the trained team wrap around
+    moved = (logits - swapped)[batch["action_mask"] > 0].abs().max()
+    assert (moved > 1e-4) == agent_embedding
+
+
 def test_layout_errors_name_what_is_wrong(vec_env):
     action_space = vec_env.action_space
     with pytest.raises(ValueError, match="Dict observation"):
@@ -147,6 +165,7 @@ def test_layout_errors_name_what_is_wrong(vec_env):
         (dict(d_model=0), "d_model"),
         (dict(n_layers=True), "n_layers"),
         (dict(presence="False"), "presence must be True or False"),
+        (dict(agent_embedding=1), "agent_embedding must be True or False"),
         (dict(n_layers=0), "n_layers"),
         (dict(ff_dim=-1), "ff_dim"),
         (dict(use_sde=True), "use_sde"),

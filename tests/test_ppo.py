@@ -112,12 +112,13 @@ def test_ablation_variants_train_one_iteration(policy_kwargs):
 
 def test_save_load_round_trip(tmp_path):
     vec_env = make_vec_env(2, SMALL, seed=0)
-    model = tiny_model(vec_env, curriculum_steps=1234, lr_decay=0.3, policy_kwargs={**TINY_NET, "presence": False})
+    policy_kwargs = {**TINY_NET, "presence": False, "agent_embedding": True}
+    model = tiny_model(vec_env, curriculum_steps=1234, lr_decay=0.3, policy_kwargs=policy_kwargs)
     model.learn(20)
     model.save(tmp_path / "model.zip")
     loaded = CompassPPO.load(tmp_path / "model.zip")
     assert (loaded.curriculum_steps, loaded.lr_decay, loaded.team_size) == (1234, 0.3, 2)
-    assert loaded.policy.presence is False and loaded.policy.d_model == 32
+    assert loaded.policy.presence is False and loaded.policy.agent_embedding is True and loaded.policy.d_model == 32
     obs = vec_env.reset()
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
 

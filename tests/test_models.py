@@ -17,6 +17,7 @@ TRAINED_MODELS = {
     "compass_k200_m3.zip": "compass",
     "compass_seed11_k200_m3.zip": "compass",
     "no_presence_k200_m3.zip": "no_presence",
+    "no_presence_seed11_k200_m3.zip": "no_presence",
     "stamp_star_k200_m3.zip": "stamp_star",
     "stamp_star_no_communication_k200_m3.zip": "stamp_star_no_comm",
     "no_spatial_attention_k200_m3.zip": "no_spatial_attention",

@@ -76,17 +76,17 @@ def main(argv: list[str] | None = None) -> None:
     for episode in range(args.episodes):
         torch.manual_seed(args.seed + episode)  # moves are sampled, as compass eval does
         observations, _ = env.reset(seed=args.seed + episode)
+        # The graph is drawn at reset and fixed for the episode.
+        neighbours = torch.as_tensor(observations[env.agents[0]]["graph_neighbors"]).long()  # (K, A), self-padded
+        n_nodes = neighbours.shape[0]
+        local = torch.zeros(n_nodes, n_nodes)
+        local.scatter_(1, neighbours, 1.0)
+        local.fill_diagonal_(1.0)
+        uniform_local.append(float(local.sum(1).mean()) / n_nodes)
         while env.agents:
-            first = observations[env.agents[0]]
-            neighbours = torch.as_tensor(first["graph_neighbors"]).long()  # (K, A), padded with the node itself
-            n_nodes = neighbours.shape[0]
-            local = torch.zeros(n_nodes, n_nodes)
-            local.scatter_(1, neighbours, 1.0)
-            local.fill_diagonal_(1.0)
             agent_nodes = [int(observations[agent]["agent_node"][0]) for agent in env.agents]
             occupied = torch.zeros(n_nodes)
             occupied[agent_nodes] = 1.0
-            uniform_local.append(float(local.sum(1).mean()) / n_nodes)
             uniform_occupied.append(float(occupied.sum()) / n_nodes)
             for store in captured:
                 store.clear()

@@ -20,14 +20,7 @@ import numpy as np
 import torch
 
 from compass_sb3.envs import persistent_monitoring_v0
-from compass_sb3.evaluation import (
-    HEURISTIC_METHODS,
-    METHOD_ENV_KWARGS,
-    base_method,
-    is_method_name,
-    make_team_policy,
-    parse_models,
-)
+from compass_sb3.evaluation import HEURISTIC_METHODS, RunSpec, is_method_name, make_team_policy, parse_models
 from compass_sb3.registration import PAPER_SETTING
 from compass_sb3.validation import positive_int
 
@@ -35,7 +28,7 @@ from compass_sb3.validation import positive_int
 def team_spread(method: str, model_path: str | None, episodes: int, seed: int) -> np.ndarray:
     """(episodes, 2): each episode's share of steps with a shared node and mean distance between two agents."""
     policy = make_team_policy(method, model_path)
-    env = persistent_monitoring_v0.parallel_env(**METHOD_ENV_KWARGS.get(base_method(method), {}), **PAPER_SETTING)
+    env = persistent_monitoring_v0.parallel_env(**RunSpec(method, **PAPER_SETTING, run=0, seed=seed).env_kwargs())
     per_episode = []
     for episode in range(episodes):
         shared, distances = [], []

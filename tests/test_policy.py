@@ -133,11 +133,11 @@ def test_unshared_parameters_give_each_agent_its_own_network(vec_env, batch):
 @pytest.mark.parametrize("agent_embedding", [False, True])
 def test_only_an_agent_embedding_lets_the_agent_index_change_the_moves(vec_env, batch, agent_embedding):
     policy = make_policy(vec_env, agent_embedding=agent_embedding)
-    agent_id = batch["agent_id"]
+    agent_id, team = batch["agent_id"], SMALL["n_agents"]
     with torch.no_grad():
         logits, values = policy.logits_and_values(batch)
-        swapped, swapped_values = policy.logits_and_values(with_key(batch, "agent_id", (agent_id + 1) % 3))
-        wrapped, _ = policy.logits_and_values(with_key(batch, "agent_id", agent_id + SMALL["n_agents"]))
+        swapped, swapped_values = policy.logits_and_values(with_key(batch, "agent_id", (agent_id + 1) % team))
+        wrapped, _ = policy.logits_and_values(with_key(batch, "agent_id", agent_id + team))
     torch.testing.assert_close(values, swapped_values, rtol=0, atol=0)  # the critic does not read the index
     torch.testing.assert_close(logits, wrapped, rtol=0, atol=0)  # indices beyond the trained team wrap around
     moved = (logits - swapped)[batch["action_mask"] > 0].abs().max()

@@ -125,7 +125,8 @@ def method_label(name: str) -> str:
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One evaluation episode (``extra_env_kwargs``: the env keywords of ``--env-kwargs``, the same for all)."""
+    """One evaluation episode (``extra_env_kwargs``: the env keywords of ``--env-kwargs``, the same for all;
+    ``distinct_destinations``: how a learned team draws its moves, see :mod:`compass_sb3.team_moves`)."""
 
     method: str
     n_nodes: int
@@ -135,6 +136,7 @@ class RunSpec:
     run: int
     seed: int
     extra_env_kwargs: tuple[tuple[str, Any], ...] = ()
+    distinct_destinations: bool = False
 
     def key(self) -> tuple:
         """The run's identity in ``runs.csv`` (the columns of ``KEY_COLUMNS``)."""
@@ -157,8 +159,11 @@ def _load_model(path: str):
     return CompassPPO.load(path, device="cpu")
 
 
-def make_team_policy(method: str, model_path: str | None) -> TeamPolicy:
-    """The method as an object with ``reset(observations, seed)`` and ``act(observations)``."""
+def make_team_policy(method: str, model_path: str | None, distinct_destinations: bool = False) -> TeamPolicy:
+    """The method as an object with ``reset(observations, seed)`` and ``act(observations)``.
+
+    Learned methods sample their moves, with distinct destinations if asked (heuristics choose as they do).
+    """
     from compass_sb3.baselines import HEURISTICS, TeamPolicy
 
     if method in HEURISTICS:
@@ -167,7 +172,7 @@ def make_team_policy(method: str, model_path: str | None) -> TeamPolicy:
 
     class LearnedPolicy(TeamPolicy):
         def act(self, observations):
-            return model.act(observations, deterministic=False)
+            return model.act(observations, deterministic=False, distinct_destinations=distinct_destinations)
 
     return LearnedPolicy()
 
@@ -179,7 +184,7 @@ def evaluate_run(spec: RunSpec, model_path: str | None) -> dict[str, Any]:
     from compass_sb3.envs import persistent_monitoring_v0
 
     torch.set_num_threads(1)
-    policy = make_team_policy(spec.method, model_path)
+    policy = make_team_policy(spec.method, model_path, spec.distinct_destinations)
     # Learned methods sample their moves from torch's RNG: seeding it per run (after loading, which seeds it too)
     # makes a run's result independent of what its worker ran before, so resumed or re-scheduled runs agree.
     torch.manual_seed(spec.seed)
@@ -208,9 +213,9 @@ def evaluate_run(spec: RunSpec, model_path: str | None) -> dict[str, Any]:
 
 
 def spec_fields(spec: RunSpec) -> dict[str, Any]:
-    """The columns a run spec fills in ``runs.csv`` and ``errors.csv`` (the shared env keywords are not one)."""
+    """The columns a run spec fills in ``runs.csv`` and ``errors.csv`` (what all runs of a folder share is not one)."""
     fields = asdict(spec)
-    del fields["extra_env_kwargs"]
+    del fields["extra_env_kwargs"], fields["distinct_destinations"]
     return fields
 
 
@@ -284,6 +289,23 @@ def parse_models(pairs: list[str] | None) -> dict[str, str]:
             )
         models[method] = path
     return models
+
+
+def check_communication(methods: list[str], env_kwargs: dict[str, Any]) -> None:
+    """Refuse distinct destinations for a learned method whose agents do not communicate (they cannot know where
+    their teammates move)."""
+    silent = [
+        method
+        for method in methods
+        if is_method_name(method)
+        and base_method(method) in LEARNED_METHODS
+        and {**env_kwargs, **METHOD_ENV_KWARGS.get(base_method(method), {})}.get("communication") == "none"
+    ]
+    if silent:
+        raise ValueError(
+            f"--distinct-destinations: the agents of {silent} do not communicate (communication='none'), so they "
+            "cannot avoid their teammates' destinations; evaluate them without it, in another --out"
+        )
 
 
 def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpec]) -> list[str]:
@@ -360,8 +382,11 @@ def plan_runs(args: argparse.Namespace, methods: list[str]) -> list[RunSpec]:
             for run in range(n_runs):
                 for method in methods:
                     specs.append(
-                        RunSpec(method, n_nodes, n_agents, args.targets, args.budget, run, args.seed + run, extra)
-                    )
+                        RunSpec(
+                            method, n_nodes, n_agents, args.targets, args.budget, run, args.seed + run, extra,
+                            args.distinct_destinations,
+                        )
+                    )  # fmt: skip
     return specs
 
 
@@ -534,7 +559,7 @@ def figure1(method: str, model_path: str | None, spec: RunSpec, path: Path) -> N
     from compass_sb3.envs import persistent_monitoring_v0
     from compass_sb3.envs.rendering import draw
 
-    policy = make_team_policy(method, model_path)
+    policy = make_team_policy(method, model_path, spec.distinct_destinations)
     torch.manual_seed(spec.seed)  # the same picture every time
     env = persistent_monitoring_v0.parallel_env(**spec.env_kwargs(), render_mode="rgb_array")
     observations, _ = env.reset(seed=spec.seed)
@@ -567,16 +592,23 @@ def model_digest(path: str | Path) -> str:
     return digest.hexdigest()
 
 
-def check_folder_record(out: Path, env_kwargs: dict[str, Any], seed: int, models: dict[str, str]) -> None:
+def check_folder_record(
+    out: Path, env_kwargs: dict[str, Any], seed: int, models: dict[str, str], distinct_destinations: bool = False
+) -> None:
     """Keep ``evaluation.json``: what the folder's runs depend on besides their keys in ``runs.csv``.
 
     A resumed evaluation skips every run whose method, setting and run index are in ``runs.csv``, so the runs must
-    also share ``--env-kwargs``, ``--seed`` and each learned method's model file (by content). They are recorded on
-    first use; a later command with others is refused instead of mixing them in one table.
+    also share ``--env-kwargs``, ``--seed``, ``--distinct-destinations`` and each learned method's model file (by
+    content). They are recorded on first use; a later command with others is refused instead of mixing them in one
+    table. (A record from before ``--distinct-destinations`` holds runs without it.)
     """
     path = out / FOLDER_RECORD
     record = json.loads(path.read_text()) if path.is_file() else {"env_kwargs": env_kwargs, "seed": seed}
     record.setdefault("models", {})
+    record.setdefault("distinct_destinations", False if path.is_file() else distinct_destinations)
+    if record["distinct_destinations"] != distinct_destinations:
+        flag = "with" if record["distinct_destinations"] else "without"
+        raise ValueError(f"{out} holds runs {flag} --distinct-destinations; use another --out")
     if record["env_kwargs"] != env_kwargs:
         raise ValueError(
             f"{out} holds runs with --env-kwargs {record['env_kwargs']}, not {env_kwargs}; use another --out"
@@ -605,7 +637,9 @@ def write_reports(args: argparse.Namespace, methods: list[str], models: dict[str
     figure3(rows, methods, default_nodes, default_agents, args.out / "fig3_uncertainty.png")
     shown = "compass" if "compass" in methods else methods[0]
     extra = tuple(sorted(shared_env_kwargs(args).items()))
-    spec = RunSpec(shown, default_nodes, default_agents, args.targets, args.budget, 0, args.seed, extra)
+    spec = RunSpec(
+        shown, default_nodes, default_agents, args.targets, args.budget, 0, args.seed, extra, args.distinct_destinations
+    )
     figure1(shown, models.get(shown), spec, args.out / "fig1_episode.png")
 
 
@@ -639,6 +673,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=positive_int, default=2, help="worker processes")
     parser.add_argument("--reference", default=None, metavar="METHOD",
                         help="the method comparison.md compares every other against (default: compass)")  # fmt: skip
+    parser.add_argument("--distinct-destinations", action="store_true",
+                        help="learned teams draw their moves in turn, each agent avoiding the nodes its teammates move "
+                             "to (ours, not the paper's; teams that communicate only)")  # fmt: skip
     parser.add_argument("--std", action="store_true", help="tables show mean ± std")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -651,6 +688,8 @@ def main(argv: list[str] | None = None) -> None:
         models = parse_models(args.models)
         if tuple(args.default_setting) not in {(k, m) for k in args.nodes for m in args.agents}:
             raise ValueError(f"--default-setting {args.default_setting} is not in --nodes x --agents")
+        if args.distinct_destinations:
+            check_communication(args.methods, shared_env_kwargs(args))
         probe = plan_runs(args, list(HEURISTIC_METHODS[:1]))
         methods = check_plan(args.methods, models, probe)
         if not methods:
@@ -665,7 +704,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"compass eval: error: {error}") from None
     args.out.mkdir(parents=True, exist_ok=True)
     try:
-        check_folder_record(args.out, shared_env_kwargs(args), args.seed, models)
+        check_folder_record(args.out, shared_env_kwargs(args), args.seed, models, args.distinct_destinations)
     except ValueError as error:
         raise SystemExit(f"compass eval: error: {error}") from None
     failures = run_all(plan_runs(args, methods), models, args.out, args.workers, not args.no_progress)

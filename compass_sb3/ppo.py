@@ -10,7 +10,8 @@ What it adds to ``stable_baselines3.PPO``:
   decision once in training as in rollouts;
 - team-level TensorBoard statistics under ``compass/``: the team's episode return (once per team, not M times),
   the reward terms, the curriculum weights, and the paper's metrics from the episodes' last infos;
-- :meth:`CompassPPO.act`, which acts for every agent of a PettingZoo env in one call;
+- :meth:`CompassPPO.act`, which acts for every agent of a PettingZoo env in one call (optionally with distinct
+  destinations, :mod:`compass_sb3.team_moves`);
 - one torch thread per process on CPU by default (small networks run 3-10x slower on two threads here).
 """
 
@@ -37,6 +38,7 @@ from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWra
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
 from compass_sb3.policies import CompassPolicy, ObservationLayout
+from compass_sb3.team_moves import draw_team_moves
 from compass_sb3.validation import is_integer, is_real, require
 
 # Team episodes whose statistics are averaged in the logs (SB3's ep_info_buffer keeps 100 too).
@@ -255,18 +257,32 @@ class CompassPPO(PPO):
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     # ---------------------------------------------------------------------------------------- deployment
-    def act(self, observations: dict[str, dict[str, np.ndarray]], deterministic: bool = True) -> dict[str, int]:
+    def act(
+        self,
+        observations: dict[str, dict[str, np.ndarray]],
+        deterministic: bool = True,
+        distinct_destinations: bool = False,
+    ) -> dict[str, int]:
         """Actions for every agent of a PettingZoo env from its per-agent observations, in one call.
 
         Unlike ``predict``, this does not hold the observations to the training env's shapes: the actor works on
         graphs and teams of other sizes (same number of targets), as the paper's evaluation grid needs.
+
+        :param observations: the env's observations, one entry per agent
+        :param deterministic: take each agent's most likely move instead of sampling it
+        :param distinct_destinations: the agents choose in turn, each avoiding the nodes its predecessors move to
+            (ours, not in the paper; see :mod:`compass_sb3.team_moves`)
+        :return: each agent's move
         """
         agents = list(observations)
-        batch = {
-            key: torch.as_tensor(np.stack([observations[agent][key] for agent in agents]), device=self.device)
-            for key in observations[agents[0]]
-        }
+        stacked = {key: np.stack([observations[agent][key] for agent in agents]) for key in observations[agents[0]]}
+        batch = {key: torch.as_tensor(value, device=self.device) for key, value in stacked.items()}
         self.policy.set_training_mode(False)
         with torch.no_grad():
-            actions = self.policy.get_distribution(batch).get_actions(deterministic=deterministic)
-        return {agent: int(action) for agent, action in zip(agents, actions.cpu().numpy(), strict=True)}
+            distribution = self.policy.get_distribution(batch)
+            if distinct_destinations:
+                probabilities = distribution.distribution.probs.cpu()
+                actions = draw_team_moves(probabilities, stacked["neighbors"], True, deterministic)
+            else:
+                actions = distribution.get_actions(deterministic=deterministic).cpu().numpy()
+        return {agent: int(action) for agent, action in zip(agents, actions, strict=True)}

@@ -54,3 +54,12 @@ def test_team_spread_refuses_a_learned_method_without_a_model(capsys):
     with pytest.raises(SystemExit):
         team_spread.main(["--methods", "compass"])
     assert "'compass' is neither a heuristic" in capsys.readouterr().err
+
+
+def test_distinct_destinations_play_leaves_no_step_ending_on_a_shared_node():
+    distinct_destinations = load_script("distinct_destinations")
+    model = Path(__file__).resolve().parents[1] / "models" / "compass_k200_m3.zip"
+    rows = distinct_destinations.play(str(model), "compass", episodes=1, seed=300_000, distinct=True)
+    assert rows.shape == (1, 6)
+    assert rows[0, -1] == 0.0  # the share of steps ending with two agents on one node
+    assert 0.0 < rows[0, 0] <= 1.0  # Avg Unc

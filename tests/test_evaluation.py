@@ -23,6 +23,7 @@ from PIL import Image
 
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3 import evaluation as ev
+from compass_sb3.envs import persistent_monitoring_v0
 
 TRAIN_ENV = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=5)
 TINY_NET = dict(d_model=32, n_heads=2)
@@ -475,7 +476,10 @@ def test_env_kwargs_reach_every_run_and_are_kept_per_folder(tmp_path, capsys):
     argv = [*SMALL, "--methods", "random", "--out", str(out), "--workers", "1", "--no-progress"]
     ev.main([*argv, "--env-kwargs", "k_neighbors:6", "target_speed:0.3"])
     record = json.loads((out / ev.FOLDER_RECORD).read_text())
-    assert record == {"env_kwargs": {"k_neighbors": 6, "target_speed": 0.3}, "seed": 100_000, "models": {}}
+    assert record == {
+        "env_kwargs": {"k_neighbors": 6, "target_speed": 0.3}, "seed": 100_000, "models": {},
+        "distinct_destinations": False,
+    }  # fmt: skip
     (row,) = ev.read_results(out / "runs.csv")
     spec = ev.RunSpec("random", 30, 2, 2, 10, 0, row["seed"], (("k_neighbors", 6), ("target_speed", 0.3)))
     assert ev.evaluate_run(spec, None)["team_return"] == pytest.approx(row["team_return"])
@@ -499,6 +503,43 @@ def test_stamp_star_no_comm_runs_without_communication(tmp_path):
     spec = ev.RunSpec("stamp_star_no_comm", 30, 2, 2, 10, 0, 100_000, (("communication", "shared"),))
     assert spec.env_kwargs()["communication"] == "none"
     assert "communication" not in ev.RunSpec("stamp_star", 30, 2, 2, 10, 0, 100_000).env_kwargs()
+
+
+def test_distinct_destinations_reach_the_learned_teams_and_are_kept_per_folder(models, tmp_path):
+    policy = ev.make_team_policy("compass", models["compass"], distinct_destinations=True)
+    env = persistent_monitoring_v0.parallel_env(**{**TRAIN_ENV, "n_agents": 5})
+    observations, _ = env.reset(seed=0)
+    while env.agents:
+        actions = policy.act(observations)
+        destinations = [int(observations[agent]["neighbors"][move]) for agent, move in actions.items()]
+        assert len(set(destinations)) == len(destinations)
+        observations, *_ = env.step(actions)
+    out = tmp_path / "out"
+    argv = [*SMALL, "--out", str(out), "--workers", "1", "--no-progress", "--models", f"compass={models['compass']}"]
+    ev.main([*argv, "--methods", "compass", "random", "--distinct-destinations"])
+    assert json.loads((out / ev.FOLDER_RECORD).read_text())["distinct_destinations"] is True
+    (row,) = [r for r in ev.read_results(out / "runs.csv") if r["method"] == "compass"]
+    spec = ev.RunSpec("compass", 30, 2, 2, 10, 0, row["seed"], distinct_destinations=True)
+    again = ev.evaluate_run(spec, models["compass"])
+    assert [float(u) for u in again["unc_over_time"].split()] == pytest.approx(row["unc_over_time"], abs=1e-5)
+    with pytest.raises(SystemExit, match="holds runs with --distinct-destinations"):
+        ev.main([*argv, "--methods", "compass"])
+    ev.main([*argv[:-2], "--out", str(tmp_path / "plain"), "--methods", "random"])
+    with pytest.raises(SystemExit, match="holds runs without --distinct-destinations"):
+        ev.main([*argv[:-2], "--out", str(tmp_path / "plain"), "--methods", "random", "--distinct-destinations"])
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--methods", "stamp_star_no_comm", "--models", "stamp_star_no_comm=unused.zip"],
+        ["--methods", "compass", "--models", "compass=unused.zip", "--env-kwargs", "communication:none"],
+    ],
+)
+def test_distinct_destinations_are_refused_for_teams_that_do_not_communicate(extra, tmp_path):
+    with pytest.raises(SystemExit, match="do not communicate"):
+        ev.main([*SMALL, "--out", str(tmp_path / "out"), "--no-progress", "--distinct-destinations", *extra])
+    assert not (tmp_path / "out").exists()
 
 
 def test_variants_run_their_own_model_files_as_methods_of_their_own(models, tmp_path):

@@ -134,6 +134,20 @@ def test_act_moves_every_agent_of_a_pettingzoo_env():
         observations, *_ = env.step(actions)
 
 
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_act_with_distinct_destinations_sends_no_two_agents_to_one_node(deterministic):
+    model = tiny_model(make_vec_env(1, SMALL, seed=0))
+    env = persistent_monitoring_v0.parallel_env(**{**SMALL, "n_agents": 3})
+    observations, _ = env.reset(seed=3)
+    torch.manual_seed(0)
+    while env.agents:
+        actions = model.act(observations, deterministic=deterministic, distinct_destinations=True)
+        assert all(observations[agent]["action_mask"][action] == 1 for agent, action in actions.items())
+        destinations = [int(observations[agent]["neighbors"][action]) for agent, action in actions.items()]
+        assert len(set(destinations)) == len(destinations)
+        observations, *_ = env.step(actions)
+
+
 def test_tensorboard_gets_team_statistics(tmp_path):
     model = tiny_model(make_vec_env(2, SMALL, seed=0), tensorboard_log=str(tmp_path))
     model.learn(40)

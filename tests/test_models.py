@@ -20,6 +20,7 @@ TRAINED_MODELS = {
     "no_presence_seed11_k200_m3.zip": "no_presence",
     "stamp_star_k200_m3.zip": "stamp_star",
     "stamp_star_no_communication_k200_m3.zip": "stamp_star_no_comm",
+    "stamp_star_no_communication_seed11_k200_m3.zip": "stamp_star_no_comm",
     "no_spatial_attention_k200_m3.zip": "no_spatial_attention",
     "no_spatial_attention_seed11_k200_m3.zip": "no_spatial_attention",
     "no_temporal_attention_k200_m3.zip": "no_temporal_attention",

@@ -29,7 +29,7 @@ import multiprocessing
 import os
 import re
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -291,15 +291,15 @@ def parse_models(pairs: list[str] | None) -> dict[str, str]:
     return models
 
 
-def check_communication(methods: list[str], env_kwargs: dict[str, Any]) -> None:
+def check_communication(methods: list[str], settings: list[RunSpec]) -> None:
     """Refuse distinct destinations for a learned method whose agents do not communicate (they cannot know where
-    their teammates move)."""
+    their teammates move); ``settings`` gives the shared env keywords, each method's own come from ``RunSpec``."""
     silent = [
         method
         for method in methods
         if is_method_name(method)
         and base_method(method) in LEARNED_METHODS
-        and {**env_kwargs, **METHOD_ENV_KWARGS.get(base_method(method), {})}.get("communication") == "none"
+        and replace(settings[0], method=method).env_kwargs().get("communication") == "none"
     ]
     if silent:
         raise ValueError(
@@ -603,9 +603,10 @@ def check_folder_record(
     table. (A record from before ``--distinct-destinations`` holds runs without it.)
     """
     path = out / FOLDER_RECORD
-    record = json.loads(path.read_text()) if path.is_file() else {"env_kwargs": env_kwargs, "seed": seed}
+    new = {"env_kwargs": env_kwargs, "seed": seed, "distinct_destinations": distinct_destinations}
+    record = json.loads(path.read_text()) if path.is_file() else new
     record.setdefault("models", {})
-    record.setdefault("distinct_destinations", False if path.is_file() else distinct_destinations)
+    record.setdefault("distinct_destinations", False)
     if record["distinct_destinations"] != distinct_destinations:
         flag = "with" if record["distinct_destinations"] else "without"
         raise ValueError(f"{out} holds runs {flag} --distinct-destinations; use another --out")
@@ -688,9 +689,9 @@ def main(argv: list[str] | None = None) -> None:
         models = parse_models(args.models)
         if tuple(args.default_setting) not in {(k, m) for k in args.nodes for m in args.agents}:
             raise ValueError(f"--default-setting {args.default_setting} is not in --nodes x --agents")
-        if args.distinct_destinations:
-            check_communication(args.methods, shared_env_kwargs(args))
         probe = plan_runs(args, list(HEURISTIC_METHODS[:1]))
+        if args.distinct_destinations:
+            check_communication(args.methods, probe)
         methods = check_plan(args.methods, models, probe)
         if not methods:
             raise ValueError("no method to evaluate")

@@ -281,8 +281,8 @@ class CompassPPO(PPO):
         with torch.no_grad():
             distribution = self.policy.get_distribution(batch)
             if distinct_destinations:
-                probabilities = distribution.distribution.probs.cpu()
-                actions = draw_team_moves(probabilities, stacked["neighbors"], True, deterministic)
+                probabilities, destinations = distribution.distribution.probs.cpu(), stacked["neighbors"]
+                actions = draw_team_moves(probabilities, destinations, distinct=True, deterministic=deterministic)
             else:
                 actions = distribution.get_actions(deterministic=deterministic).cpu().numpy()
         return {agent: int(action) for agent, action in zip(agents, actions, strict=True)}

@@ -21,7 +21,8 @@ M agents on a k-nearest-neighbour graph of K nodes in the unit square keep a bel
 COMPASS paper, Section III). Each target has its own Gaussian process over (x, y, t); every agent's detections and
 misses are broadcast, so one belief serves the whole team (`communication="shared"`, the default). With
 `communication="none"` (the paper's STAMP* baseline) each agent also keeps a belief of its own measurements and acts
-on that alone; the team's belief still records everything, for the reward and the metrics (Communication).
+on that alone, and with `communication="positions"` (ours) the agents broadcast where they stand but not what they
+measure; the team's belief still records everything, for the reward and the metrics (Communication).
 
 ## Time model
 Agents move at unit speed along edges; targets at `target_speed` times that speed. One action step moves every
@@ -56,9 +57,11 @@ time_length_scale` are forgotten. GP: Matérn nu = 1.5, length scales (`space_le
 ## Communication
 `communication="shared"`: every agent observes the team's belief and every agent's position (presence, distance to
 the nearest agent). `communication="none"`: agent m's `node_history` holds the GP of its own detections and misses
-only, its presence column marks only its own node and its `node_graph` distance is to itself; the reward, `state`,
-the metrics and the picture use the team's belief of all measurements (what the mission has gathered, as in the
-evaluation of every method). With one agent the two are the same.
+only, its presence column marks only its own node and its `node_graph` distance is to itself.
+`communication="positions"` (ours): agent m's belief is its own, as with "none", but its presence column and distance
+are the team's, as with "shared" (the actor knows where its teammates stand but not what they measured). In all three
+the reward, `state`, the metrics and the picture use the team's belief of all measurements (what the mission has
+gathered, as in the evaluation of every method). With one agent the three are the same.
 
 ## Rewards
 One team reward, the same for every agent: `R = w_info * IG - w_cov * CP - w_path * PP` (paper, Section IV-B).
@@ -126,8 +129,9 @@ DETECTION_POSITIONS = ("target", "agent")
 INFO_GAIN_SITES = ("nodes", "targets")
 # How the budget's last step ends an episode: a truncation (bootstrapped by learners) or a termination (not).
 MISSION_ENDS = ("truncation", "termination")
-# What an agent's observation is built from: the team's shared measurements or only its own.
-COMMUNICATIONS = ("shared", "none")
+# What an agent's observation is built from: the team's measurements and positions, only its own measurements with
+# the team's positions (ours), or only its own measurements and position (the paper's STAMP*).
+COMMUNICATIONS = ("shared", "positions", "none")
 # The paper's metrics in info["episode_metrics"] (which also holds "metric_steps", the steps they average over).
 EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # Node indices travel as int16 in the per-node neighbour table of the observation.
@@ -168,8 +172,9 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     :param space_length_scale: spatial length scale of the GP kernel (authors' code: 0.1)
     :param time_length_scale: temporal length scale of the GP kernel, time units (ours: 0.4)
     :param mission_end: how the budget's last step ends an episode, "truncation" or "termination" (Episode end)
-    :param communication: what an agent observes, the team's belief and positions ("shared") or only its own
-        measurements and position ("none", the paper's STAMP*; see Communication)
+    :param communication: what an agent observes, the team's belief and positions ("shared"), its own measurements
+        with the team's positions ("positions", ours) or only its own measurements and position ("none", the
+        paper's STAMP*; see Communication)
     :param obs_dtype: dtype of the node tensors, "float16" or "float32"
     :param track_metrics: compute the grid metrics at every step (evaluation), not only at the last one
     :param render_mode: None, "human" or "rgb_array"
@@ -287,9 +292,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.state_size = 4 * n_targets + 2 * n_agents + 1
         self._build_spaces()
         self._belief = self._new_belief()
-        # Without communication, agent m observes its own belief and history; with it, all observe the team's.
-        n_views = n_agents if communication == "none" else 1
-        self._agent_beliefs = [self._new_belief() for _ in range(n_agents)] if communication == "none" else []
+        # Unless measurements are shared, agent m observes its own belief and history; if they are, all the team's.
+        own_beliefs = communication != "shared"
+        n_views = n_agents if own_beliefs else 1
+        self._agent_beliefs = [self._new_belief() for _ in range(n_agents)] if own_beliefs else []
         self._histories = [
             PooledHistory(history, pool_stride, n_nodes, self.n_node_features, OBS_DTYPES[obs_dtype])
             for _ in range(n_views)
@@ -539,7 +545,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         """Push this step's node features to the history and refresh the per-step observation parts.
 
         :param team_prediction: mean and variance (N, 2 K) of the team belief at the nodes now and ``horizon``
-            later (time-major); read only with shared communication (None otherwise)
+            later (time-major); read only when the team's measurements are shared (None otherwise)
         """
         if self.communication == "shared":
             predictions = [team_prediction]
@@ -547,7 +553,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         else:
             times = [self.time, self.time + self.horizon]
             predictions = [belief.predict_at_query_points(times) for belief in self._agent_beliefs]
-            observers = [self.agent_nodes[m : m + 1] for m in range(self.n_agents)]
+            if self.communication == "positions":
+                observers = [self.agent_nodes] * self.n_agents
+            else:
+                observers = [self.agent_nodes[m : m + 1] for m in range(self.n_agents)]
         self._views = []
         for (view_mean, view_var), history, nodes in zip(predictions, self._histories, observers, strict=True):
             history.push(self._node_frame(view_mean, view_var, nodes))
@@ -577,7 +586,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         masks = self.graph.neighbor_mask[self.agent_nodes].astype(np.int8)
         observations = {}
         for m, agent in enumerate(self.agents):
-            node_history, history_mask, node_graph = self._views[m if self.communication == "none" else 0]
+            node_history, history_mask, node_graph = self._views[m if self._agent_beliefs else 0]
             observations[agent] = {
                 "node_history": node_history,
                 "history_mask": history_mask,

@@ -534,9 +534,10 @@ def test_without_communication_each_agent_observes_the_gp_of_its_own_measurement
     assert env._belief.n_rows > max(belief.n_rows for belief in env._agent_beliefs)
 
 
-def test_communication_changes_the_observations_but_not_the_mission():
+@pytest.mark.parametrize("communication", ["none", "positions"])
+def test_communication_changes_the_observations_but_not_the_mission(communication):
     shared = run_episode(make_env(), seed=4, action_seed=1)
-    local = run_episode(make_env(communication="none"), seed=4, action_seed=1)
+    local = run_episode(make_env(communication=communication), seed=4, action_seed=1)
     assert len(shared) == len(local)
     for (_, *shared_step), (_, *local_step) in zip(shared[1:], local[1:], strict=True):
         # Same moves, so the same rewards, terminations, truncations and infos (the team belief is unchanged).
@@ -548,18 +549,40 @@ def test_communication_changes_the_observations_but_not_the_mission():
     assert not np.array_equal(last_local["agent_0"]["node_history"], last_local["agent_1"]["node_history"])
 
 
-def test_one_agent_without_communication_observes_the_team_belief():
+@pytest.mark.parametrize("communication", ["none", "positions"])
+def test_one_agent_without_communication_observes_the_team_belief(communication):
     shared = run_episode(make_env(n_agents=1), seed=4)
-    local = run_episode(make_env(n_agents=1, communication="none"), seed=4)
+    local = run_episode(make_env(n_agents=1, communication=communication), seed=4)
     assert_tree_equal(shared, local)
 
 
-def test_communication_none_passes_the_parallel_api_test():
-    parallel_api_test(make_env(budget=6, communication="none"), num_cycles=20)
+def test_positions_only_combines_its_own_belief_with_the_teams_positions():
+    # The same moves under the three modes: with "positions" an agent's GP features are those it has without
+    # communication, and its presence column and distance to the nearest agent are those of the shared mode.
+    runs = {
+        mode: run_episode(make_env(communication=mode), seed=4, action_seed=1)
+        for mode in persistent_monitoring_v0.COMMUNICATIONS
+    }
+    n_gp = 4 * make_env().n_targets
+    for step in range(len(runs["shared"])):
+        # The reset's entry starts with the observations, a step's with the actions.
+        shared, none, positions = (runs[mode][step][min(step, 1)] for mode in ("shared", "none", "positions"))
+        for agent, obs in positions.items():
+            np.testing.assert_array_equal(obs["node_history"][..., :n_gp], none[agent]["node_history"][..., :n_gp])
+            np.testing.assert_array_equal(obs["node_history"][..., -1], shared[agent]["node_history"][..., -1])
+            np.testing.assert_array_equal(obs["node_graph"], shared[agent]["node_graph"])
+            np.testing.assert_array_equal(obs["history_mask"], shared[agent]["history_mask"])
+    last = runs["positions"][-1][1]
+    assert not np.array_equal(last["agent_0"]["node_history"], last["agent_1"]["node_history"])
+
+
+@pytest.mark.parametrize("communication", ["none", "positions"])
+def test_communication_passes_the_parallel_api_test(communication):
+    parallel_api_test(make_env(budget=6, communication=communication), num_cycles=20)
 
 
 def test_communication_rejects_unknown_values():
-    with pytest.raises(ValueError, match="communication must be one of \\('shared', 'none'\\)"):
+    with pytest.raises(ValueError, match="communication must be one of \\('shared', 'positions', 'none'\\)"):
         make_env(communication="local")
 
 

@@ -190,15 +190,24 @@ class AuctionPolicy(TeamPolicy):
         self.graph = ObservedGraph.from_observation(next(iter(observations.values())))
         self.goals: dict[str, int] = {}
 
+    def target_goals(self, obs: dict[str, np.ndarray], newest: np.ndarray) -> np.ndarray:
+        """(N,) each target's goal node: where its belief is highest one horizon ahead (mean plus std).
+
+        :param obs: one agent's observation
+        :param newest: (K, 4N + 1) the newest slot of its ``node_history``, as float64
+        """
+        n_targets = targets_from_node_features(newest.shape[1])
+        mean_ahead = newest[:, 2 * n_targets : 3 * n_targets]
+        std_ahead = newest[:, 3 * n_targets : 4 * n_targets]
+        return np.argmax(mean_ahead + std_ahead, axis=0)
+
     def assign(self, observations: Observations) -> dict[str, int]:
         """Distinct goal nodes of the agents for this step."""
         first = next(iter(observations.values()))
         newest = first["node_history"][:, -1, :].astype(np.float64)  # (K, 4N + 1)
         n_targets = targets_from_node_features(newest.shape[1])
         std_now = newest[:, n_targets : 2 * n_targets]
-        mean_ahead = newest[:, 2 * n_targets : 3 * n_targets]
-        std_ahead = newest[:, 3 * n_targets : 4 * n_targets]
-        goal_of_target = np.argmax(mean_ahead + std_ahead, axis=0)  # (N,)
+        goal_of_target = self.target_goals(first, newest)
         value_of_target = std_now[goal_of_target, np.arange(n_targets)]
         agents = list(observations)
         nodes = np.array([int(observations[a]["agent_node"][0]) for a in agents])

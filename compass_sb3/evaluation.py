@@ -177,14 +177,20 @@ def make_team_policy(method: str, model_path: str | None, distinct_destinations:
     return LearnedPolicy()
 
 
-def evaluate_run(spec: RunSpec, model_path: str | None) -> dict[str, Any]:
-    """Play one episode and return its result row (``unc_over_time``: Avg Unc at every decision step)."""
+def evaluate_run(spec: RunSpec, model_path: str | None, policy: TeamPolicy | None = None) -> dict[str, Any]:
+    """Play one episode and return its result row (``unc_over_time``: Avg Unc at every decision step).
+
+    :param spec: the episode
+    :param model_path: the model file of a learned method (None for heuristics)
+    :param policy: plays the episode instead of the spec's method (diagnostics; the row still names the method)
+    """
     import torch
 
     from compass_sb3.envs import persistent_monitoring_v0
 
     torch.set_num_threads(1)
-    policy = make_team_policy(spec.method, model_path, spec.distinct_destinations)
+    if policy is None:
+        policy = make_team_policy(spec.method, model_path, spec.distinct_destinations)
     # Learned methods sample their moves from torch's RNG: seeding it per run (after loading, which seeds it too)
     # makes a run's result independent of what its worker ran before, so resumed or re-scheduled runs agree.
     torch.manual_seed(spec.seed)

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import make_env, masked_actions
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -63,3 +64,32 @@ def test_distinct_destinations_play_leaves_no_step_ending_on_a_shared_node():
     assert rows.shape == (1, 6)
     assert rows[0, -1] == 0.0  # the share of steps ending with two agents on one node
     assert 0.0 < rows[0, 0] <= 1.0  # Avg Unc
+
+
+def test_true_target_auction_aims_each_target_at_the_node_nearest_its_true_position():
+    headroom = load_script("headroom")
+    env = make_env(n_targets=6)
+    rng = np.random.default_rng(0)
+    observations, _ = env.reset(seed=7)
+    policy = headroom.TrueTargetAuction()
+    policy.reset(observations)
+    for _ in range(env.budget):
+        first = observations["agent_0"]
+        goals = policy.target_goals(first, first["node_history"][:, -1, :].astype(np.float64))
+        # Against the env's own (float64) graph and routes: each goal is a nearest node, up to float16 coordinates.
+        gaps = np.linalg.norm(env.graph.positions[:, None] - env.routes.positions(env.time)[None], axis=-1)
+        np.testing.assert_allclose(gaps[goals, np.arange(env.n_targets)], gaps.min(0), atol=1e-3)
+        assigned = policy.assign(observations)
+        assert len(set(assigned.values())) == env.n_agents
+        observations, *_ = env.step(masked_actions(rng, observations))
+
+
+def test_headroom_plays_every_method_on_the_same_episodes(capsys):
+    headroom = load_script("headroom")
+    metrics = headroom.play(headroom.TRUE_TARGET_AUCTION, None, episodes=2, seed=300_000)
+    assert metrics.shape == (2, 5)
+    assert np.all((metrics[:, 0] > 0) & (metrics[:, 0] <= 1))  # Avg Unc: a mean std under a unit prior
+    headroom.main(["--methods", "auction", "auction", "--episodes", "2"])
+    rows = capsys.readouterr().out.splitlines()[2:]
+    assert [row.split(" | ")[0] for row in rows] == ["auction", "auction"]
+    assert not any("(Δ" in row for row in rows)  # the same method on the same episodes: no difference to print

@@ -23,7 +23,7 @@ import torch
 
 from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
-from compass_sb3.evaluation import METHOD_SWITCHES, RunSpec
+from compass_sb3.evaluation import METHOD_SWITCHES, RunSpec, mean_se
 from compass_sb3.ppo import CompassPPO
 from compass_sb3.registration import PAPER_SETTING
 from compass_sb3.team_moves import draw_team_moves
@@ -73,14 +73,11 @@ def main(argv: list[str] | None = None) -> None:
     distinct = play(args.model, args.method, args.episodes, args.seed, distinct=True)
     difference = distinct - sampled
 
-    def mean_se(x: np.ndarray, sign: str = "") -> str:
-        return f"{x.mean():{sign}.3f} ± {x.std(ddof=1) / np.sqrt(len(x)):.3f}"
-
     setting = f"K={PAPER_SETTING['n_nodes']}, M={PAPER_SETTING['n_agents']}"
     print(f"{args.model}, {setting}: {args.episodes} paired episodes from seed {args.seed}")
     print("metric | as sampled | distinct destinations | Δ (distinct - sampled)")
     for column, name in enumerate((*EPISODE_METRICS, "steps ending with agents on one node")):
-        cells = mean_se(sampled[:, column]), mean_se(distinct[:, column]), mean_se(difference[:, column], "+")
+        cells = mean_se(sampled[:, column]), mean_se(distinct[:, column]), mean_se(difference[:, column], signed=True)
         print(f"{name} | " + " | ".join(cells))
 
 

@@ -19,7 +19,14 @@ import torch
 
 from compass_sb3.baselines import AuctionPolicy
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
-from compass_sb3.evaluation import HEURISTIC_METHODS, RunSpec, evaluate_run, is_method_name, parse_models
+from compass_sb3.evaluation import (
+    HEURISTIC_METHODS,
+    RunSpec,
+    evaluate_run,
+    is_method_name,
+    mean_se,
+    parse_models,
+)
 from compass_sb3.policies.layout import targets_from_node_features
 from compass_sb3.registration import PAPER_SETTING
 from compass_sb3.validation import positive_int
@@ -78,10 +85,7 @@ def main(argv: list[str] | None = None) -> None:
         cells = []
         for column in range(len(EPISODE_METRICS)):
             values, gaps = metrics[:, column], metrics[:, column] - reference[:, column]
-            cell = f"{values.mean():.3f} ± {values.std(ddof=1) / np.sqrt(len(values)):.3f}"
-            if gaps.any():
-                cell += f" (Δ {gaps.mean():+.3f} ± {gaps.std(ddof=1) / np.sqrt(len(gaps)):.3f})"
-            cells.append(cell)
+            cells.append(mean_se(values) + (f" (Δ {mean_se(gaps, signed=True)})" if gaps.any() else ""))
         print(f"{method} | " + " | ".join(cells))
 
 

@@ -20,7 +20,14 @@ import numpy as np
 import torch
 
 from compass_sb3.envs import persistent_monitoring_v0
-from compass_sb3.evaluation import HEURISTIC_METHODS, RunSpec, is_method_name, make_team_policy, parse_models
+from compass_sb3.evaluation import (
+    HEURISTIC_METHODS,
+    RunSpec,
+    is_method_name,
+    make_team_policy,
+    mean_se,
+    parse_models,
+)
 from compass_sb3.registration import PAPER_SETTING
 from compass_sb3.validation import positive_int
 
@@ -63,8 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     print("method | steps with agents on one node | mean distance between two agents")
     for method in args.methods:
         spread = team_spread(method, models.get(method), args.episodes, args.seed)
-        mean, se = spread.mean(0), spread.std(0, ddof=1) / np.sqrt(len(spread))
-        print(f"{method} | {mean[0]:.3f} ± {se[0]:.3f} | {mean[1]:.3f} ± {se[1]:.3f}")
+        print(f"{method} | {mean_se(spread[:, 0])} | {mean_se(spread[:, 1])}")
 
 
 if __name__ == "__main__":

@@ -428,6 +428,17 @@ def _mean_std(rows: list[dict[str, Any]], name: str) -> tuple[float, float]:
     return float(values.mean()), float(values.std())
 
 
+def standard_error(values: np.ndarray) -> float:
+    """Standard error of the mean of per-run values (sample standard deviation / sqrt(runs)); NaN below two runs."""
+    values = np.asarray(values, dtype=float)
+    return float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
+
+
+def mean_se(values: np.ndarray, signed: bool = False) -> str:
+    """``mean ± SE`` to three decimals; ``signed`` writes the sign of a positive mean too (for differences)."""
+    return f"{np.mean(values):{'+' if signed else ''}.3f} ± {standard_error(values):.3f}"
+
+
 def _select(rows, **where) -> list[dict[str, Any]]:
     return [row for row in rows if all(row[k] == v for k, v in where.items())]
 
@@ -511,18 +522,19 @@ def comparison(
         for method in (reference, *others):
             selected = _select(rows, method=method)
             values = np.array([row[name] for row in selected])
-            cell = f"{values.mean():.3f} ± {values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0:.3f}"
+            cell = mean_se(values)
             if method == reference:
                 lines.append(f"| {label} | {method_label(method)} | {len(values)} | {cell} | | |")
                 continue
             delta = np.array(
                 [row[name] - reference_runs[row["run"]][name] for row in selected if row["run"] in reference_runs]
             )
-            se = delta.std(ddof=1) / np.sqrt(len(delta)) if len(delta) > 1 else float("nan")
+            se = standard_error(delta)
             margin = delta.mean() if lower_is_better else -delta.mean()
             verdict = "yes, > 2 SE" if margin > 2 * se else "yes, > 1 SE" if margin > se else "no"
-            difference = f"{delta.mean():+.3f} ± {se:.3f}"
-            lines.append(f"| {label} | {method_label(method)} | {len(values)} | {cell} | {difference} | {verdict} |")
+            lines.append(
+                f"| {label} | {method_label(method)} | {len(values)} | {cell} | {mean_se(delta, True)} | {verdict} |"
+            )
     return "\n".join(lines) + "\n"
 
 

@@ -419,6 +419,17 @@ def test_table2_lists_the_full_model_and_the_ablations_present(reference):
         assert all(number(shown[m]) == f"{group[m]:.{digits}f}" for m in shown)
 
 
+def test_mean_se_is_the_mean_and_scipys_standard_error():
+    from scipy import stats
+
+    values = np.random.default_rng(0).normal(0.3, 0.1, size=17)
+    assert ev.standard_error(values) == pytest.approx(stats.sem(values))
+    assert ev.mean_se(values) == f"{values.mean():.3f} ± {stats.sem(values):.3f}"
+    assert ev.mean_se(np.array([0.25, 0.75]), signed=True) == "+0.500 ± 0.250"
+    assert ev.mean_se(np.array([-0.25, -0.75]), signed=True) == "-0.500 ± 0.250"
+    assert np.isnan(ev.standard_error(np.array([0.4])))  # one run has no spread to measure
+
+
 def test_comparison_pairs_the_runs_and_grades_the_differences():
     """Paired differences against COMPASS: mean and standard error of the per-run differences, with the verdict."""
     rng = np.random.default_rng(0)

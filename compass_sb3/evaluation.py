@@ -227,16 +227,18 @@ def spec_fields(spec: RunSpec) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------- results file
 def read_results(path: Path) -> list[dict[str, Any]]:
-    """Rows of ``runs.csv``; a line cut short by an interruption (or glued to one) is dropped."""
+    """Rows of ``runs.csv``, one per run key; a line cut short by an interruption (or glued to one) is dropped,
+    and so is a repeat of a run already read (two evaluations writing to one folder at once), which would otherwise
+    count twice in the means and shrink the standard errors."""
     if not path.is_file():
         return []
-    rows = []
+    rows = {}
     with path.open(newline="") as stream:
         for row in csv.DictReader(stream):
             parsed = _parse_row(row)
             if parsed is not None:
-                rows.append(parsed)
-    return rows
+                rows.setdefault(tuple(parsed[c] for c in KEY_COLUMNS), parsed)
+    return list(rows.values())
 
 
 def _parse_row(row: dict[str, str | None]) -> dict[str, Any] | None:
@@ -293,8 +295,18 @@ def parse_models(pairs: list[str] | None) -> dict[str, str]:
                 f"--models: {method!r} is not a learned method; learned methods: {list(LEARNED_METHODS)}, or "
                 f"METHOD{VARIANT_SEPARATOR}TAG with a TAG of letters, digits, '_', '.' or '-' for another model"
             )
+        if method in models:
+            raise ValueError(f"--models names {method!r} twice (give another model a variant name {method}:TAG)")
         models[method] = path
     return models
+
+
+def check_no_repeats(args: argparse.Namespace) -> None:
+    """Refuse a method or grid value given twice: its runs would share keys and count twice in every mean."""
+    for flag, values in (("--methods", args.methods), ("--nodes", args.nodes), ("--agents", args.agents)):
+        repeated = sorted({v for v in values if values.count(v) > 1}, key=values.index)
+        if repeated:
+            raise ValueError(f"{flag} gives {repeated} more than once")
 
 
 def check_communication(methods: list[str], settings: list[RunSpec]) -> None:
@@ -704,6 +716,7 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         shared_env_kwargs(args)
+        check_no_repeats(args)
         models = parse_models(args.models)
         if tuple(args.default_setting) not in {(k, m) for k in args.nodes for m in args.agents}:
             raise ValueError(f"--default-setting {args.default_setting} is not in --nodes x --agents")

@@ -223,6 +223,9 @@ def test_a_line_cut_short_is_ignored(reference, tmp_path):
     runs.write_text(text + lines[3][:60] + "\r\n")  # a crash in the middle of a line, at the metrics
     rows = ev.read_results(runs)
     assert len(rows) == N_RUNS and len({key(row) for row in rows}) == N_RUNS
+    runs.write_text(text + lines[3] + "\r\n")  # a run written twice (two evaluations in one folder) counts once
+    rows = ev.read_results(runs)
+    assert len(rows) == N_RUNS and len({key(row) for row in rows}) == N_RUNS
     runs.write_text(lines[0] + "\r\n")
     assert ev.read_results(runs) == []
     assert ev.read_results(tmp_path / "nothing.csv") == []
@@ -311,11 +314,15 @@ def bad_models(tmp_path_factory) -> dict[str, str]:
         (["--methods", "compass:np", "--models", "compass:np={no_presence}"], "--models compass:np: .* is a policy"),
         (["--methods", "random", "auction", "--reference", "coverage"], "--reference 'coverage' is not one of"),
         (["--methods", "compass", "random", "--reference", "compass"], "--reference 'compass' has no model file"),
+        (["--methods", "random", "auction", "random"], "--methods gives \\['random'\\] more than once"),
+        (["--methods", "random", "--agents", "2", "2"], "--agents gives \\[2\\] more than once"),
+        (["--models", "compass=a.zip", "compass=b.zip"], "--models names 'compass' twice"),
     ],
     ids=["unknown-method", "models-not-learned", "models-no-equals", "models-missing-file", "models-other-targets",
          "models-not-compass", "models-corrupt", "agents-over-nodes", "budget-zero", "default-setting-off-grid",
          "nothing-to-run", "variant-of-heuristic", "models-variant-of-heuristic", "models-variant-bad-tag",
-         "models-variant-other-architecture", "reference-not-evaluated", "reference-without-model"],
+         "models-variant-other-architecture", "reference-not-evaluated", "reference-without-model", "repeated-method",
+         "repeated-grid-value", "repeated-model"],
 )  # fmt: skip
 def test_bad_input_fails_before_any_run(extra, message, models, bad_models, tmp_path):
     paths = {**models, **bad_models}

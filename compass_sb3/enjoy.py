@@ -6,6 +6,9 @@
     compass enjoy --algo compass_ppo --env PersistentMonitoringTiny-v0 -f logs --exp-id 2 --load-best
     compass enjoy -i models/compass_k200_m3.zip --env PersistentMonitoring-v0 -o videos
 
+A model in an experiment folder of ``compass train`` plays in the env it was trained in: the env keywords of the
+experiment's ``<env>/config.yml`` (as the zoo's enjoy reads its saved ``env_kwargs``), with ``--env-kwargs`` over them.
+
 Writes ``<output>/<env>_seed<seed>.gif`` (one frame per step: trajectories over the GP std map, true targets) and
 ``<output>/<env>_seed<seed>.json`` (the episode's metrics), and prints the metrics.
 """
@@ -15,8 +18,10 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import yaml
 
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.registration import env_constructor
@@ -48,6 +53,15 @@ def find_model(args: argparse.Namespace) -> Path:
     return folder / name
 
 
+def experiment_env_kwargs(model_path: Path, env_id: str) -> dict[str, Any]:
+    """The env keywords a model's experiment was trained with (``<its folder>/<env>/config.yml``), or none for a model
+    outside an experiment folder."""
+    config = model_path.parent / env_id / "config.yml"
+    if not config.is_file():
+        return {}
+    return dict((yaml.safe_load(config.read_text()) or {}).get("env_kwargs") or {})
+
+
 def write_gif(path: Path, frames: list[np.ndarray]) -> None:
     """Frames as an animated GIF, written atomically."""
     from PIL import Image
@@ -64,6 +78,7 @@ def run(args: argparse.Namespace) -> list[dict[str, float]]:
     if reserved:
         raise ConfigError(f"--env-kwargs: {reserved} are set by compass enjoy (the picture: --render-target)")
     model_path = find_model(args)
+    env_kwargs = {**experiment_env_kwargs(model_path, args.env), **env_kwargs}
     model = algorithm(args.algo).load(model_path, device="cpu")
     output = args.output_folder or model_path.parent / "videos"
     env_fn = env_constructor(args.env, **env_kwargs, **ENJOY_ENV_KWARGS, render_target=args.render_target)
@@ -112,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         run(args)
-    except ValueError as error:  # ConfigError, and the bad values the env refuses
+    except ValueError as error:  # ConfigError, the bad values the env refuses, a model the env does not fit
         raise SystemExit(f"compass enjoy: error: {error}") from None
 
 

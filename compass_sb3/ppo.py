@@ -38,6 +38,7 @@ from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWra
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
 from compass_sb3.policies import CompassPolicy, ObservationLayout
+from compass_sb3.policies.layout import targets_from_node_features
 from compass_sb3.team_moves import draw_team_moves
 from compass_sb3.validation import is_integer, is_real, require
 
@@ -274,6 +275,7 @@ class CompassPPO(PPO):
             (ours, not in the paper; see :mod:`compass_sb3.team_moves`)
         :return: each agent's move
         """
+        self._check_act_observations(observations)
         agents = list(observations)
         stacked = {key: np.stack([observations[agent][key] for agent in agents]) for key in observations[agents[0]]}
         batch = {key: torch.as_tensor(value, device=self.device) for key, value in stacked.items()}
@@ -286,3 +288,19 @@ class CompassPPO(PPO):
             else:
                 actions = distribution.get_actions(deterministic=deterministic).cpu().numpy()
         return {agent: int(action) for agent, action in zip(agents, actions, strict=True)}
+
+    def _check_act_observations(self, observations: dict[str, dict[str, np.ndarray]]) -> None:
+        """Refuse observations the network cannot read: none, or a target count or history the model was not
+        trained on (the graph and the team may differ from training, these two may not)."""
+        if not observations:
+            raise ValueError("act: observations holds no agent (the episode is over once env.agents is empty)")
+        if not isinstance(self.policy, CompassPolicy):
+            return  # SB3's own policies read fixed shapes and check them themselves
+        history = next(iter(observations.values()))["node_history"]
+        layout = self.policy.layout
+        n_slots, n_targets = history.shape[-2], targets_from_node_features(history.shape[-1])
+        if (n_slots, n_targets) != (layout.n_slots, layout.n_targets):
+            raise ValueError(
+                f"act: the model was trained with {layout.n_targets} targets and {layout.n_slots} history slots, the "
+                f"env gives {n_targets} and {n_slots} (set n_targets, history and pool_stride as in training)"
+            )

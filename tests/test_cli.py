@@ -122,6 +122,11 @@ def test_the_final_model_loads_with_the_overrides_and_acts(trained):
         observations, *_ = env.step(actions)
         steps += 1
     assert steps == BUDGET
+    with pytest.raises(ValueError, match="observations holds no agent"):
+        model.act({agent: observations[agent] for agent in env.agents})  # the episode is over: no agent left
+    observations, _ = env_constructor(TINY, history=16)().reset(seed=0)  # 8 pooled slots
+    with pytest.raises(ValueError, match="2 targets and 4 history slots, the env gives 2 and 8"):
+        model.act(observations)
 
 
 def test_tensorboard_gets_sb3_compass_image_and_hparams(trained):
@@ -335,6 +340,25 @@ def test_enjoy_selects_the_experiment_and_model(two_experiments):
     videos = experiment(two_experiments, 1) / "videos"  # next to the selected model
     assert sorted(p.name for p in videos.iterdir()) == [f"{TINY}_seed0.gif", f"{TINY}_seed0.json"]
     assert not (experiment(two_experiments, 10) / "videos").exists()
+
+
+def test_enjoy_plays_in_the_env_of_the_experiment(two_experiments):
+    logs, config = str(two_experiments / "logs"), experiment(two_experiments, 1) / TINY / "config.yml"
+    saved = yaml.safe_load(config.read_text())
+    assert saved["env_kwargs"]["target_speed"] == 0.5  # the run's --env-kwargs were saved
+    config.write_text(yaml.safe_dump({**saved, "env_kwargs": {**saved["env_kwargs"], "budget": 3}}))
+    for flags, frames in (([], 3 + 1), (["--env-kwargs", "budget:4"], 4 + 1)):  # the command line overrides it
+        out = two_experiments / f"videos_{frames}"
+        enjoy_main(["--env", TINY, "-f", logs, "--exp-id", "1", "-o", str(out), *flags])
+        with Image.open(out / f"{TINY}_seed0.gif") as gif:
+            assert gif.n_frames == frames
+    # A model outside an experiment folder plays the registered env (budget 10); an env it does not fit is refused.
+    loose = shutil.copy(experiment(two_experiments, 1) / "best_model.zip", two_experiments / "loose.zip")
+    enjoy_main(["--env", TINY, "-i", str(loose), "-o", str(two_experiments / "videos_loose")])
+    with Image.open(two_experiments / "videos_loose" / f"{TINY}_seed0.gif") as gif:
+        assert gif.n_frames == env_constructor(TINY)().budget + 1
+    message = system_exit_message(["--env", TINY, "-i", str(loose), "--env-kwargs", "n_targets:3"], enjoy_main)
+    assert message.startswith("compass enjoy: error: act: the model was trained with 2 targets")
 
 
 def test_enjoy_errors_name_what_is_missing(two_experiments, tmp_path):

@@ -116,6 +116,20 @@ class CompassPPO(PPO):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
+        # SB3's own keywords fail late (an assertion, or a first rollout) or not at all; check them here.
+        for name, value in (("learning_rate", learning_rate), ("clip_range", clip_range)):
+            require(name, value, callable(value) or (is_real(value) and value > 0), "a number > 0 or a schedule")
+        for name, value, smallest in (
+            ("n_steps", n_steps, 1),
+            ("batch_size", batch_size, 2),
+            ("n_epochs", n_epochs, 1),
+        ):
+            require(name, value, is_integer(value) and value >= smallest, f"an integer >= {smallest}")
+        for name, value in (("gamma", gamma), ("gae_lambda", gae_lambda)):
+            require(name, value, is_real(value) and 0 <= value <= 1, "a number in [0, 1]")
+        for name, value in (("ent_coef", ent_coef), ("vf_coef", vf_coef)):
+            require(name, value, is_real(value) and value >= 0, "a number >= 0")
+        require("max_grad_norm", max_grad_norm, is_real(max_grad_norm) and max_grad_norm > 0, "a number > 0")
         require("lr_decay", lr_decay, is_real(lr_decay) and 0 < lr_decay <= 1, "a number in (0, 1]")
         require("curriculum", curriculum, isinstance(curriculum, bool), "True or False")
         require("curriculum_steps", curriculum_steps, is_integer(curriculum_steps) and curriculum_steps >= 1,
@@ -138,9 +152,6 @@ class CompassPPO(PPO):
         self.team_size = 1
         if env is not None:
             env = self._wrap_team_env(env)
-            # On load (_init_setup_model False) the saved batch size replaces this default afterwards.
-            if _init_setup_model and batch_size % self.team_size:
-                raise ValueError(f"batch_size ({batch_size}) must be a multiple of M = {self.team_size}")
         if rollout_buffer_class is TeamDictRolloutBuffer:
             rollout_buffer_kwargs = {"team_size": self.team_size, **(rollout_buffer_kwargs or {})}
         super().__init__(
@@ -164,7 +175,9 @@ class CompassPPO(PPO):
         self.team_episodes: deque[dict[str, float]] = deque(maxlen=STATS_WINDOW)
 
     def _setup_model(self) -> None:
-        # Here rather than in __init__, so that a loaded model applies its own saved setting.
+        # Here rather than in __init__, so that a loaded model checks and applies its own saved (or overridden) setting.
+        if self.batch_size % self.team_size:
+            raise ValueError(f"batch_size ({self.batch_size}) must be a multiple of M = {self.team_size}")
         if self.torch_threads is not None:
             torch.set_num_threads(self.torch_threads)
         super()._setup_model()

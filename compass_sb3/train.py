@@ -130,6 +130,24 @@ class AtomicCheckpointCallback(CheckpointCallback):
         super().__init__(max(save_freq_agent_steps // num_envs, 1), str(save_path), name_prefix="rl_model")
 
 
+class AtomicEvalCallback(EvalCallback):
+    """SB3's ``EvalCallback`` with ``evaluations.npz`` written atomically (SB3 rewrites it in place with ``np.savez``
+    after each evaluation, and a crash then would leave half a file)."""
+
+    def _on_step(self) -> bool:
+        # SB3's own test of whether this step evaluates (and so writes the file).
+        evaluates = self.log_path is not None and self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
+        if not evaluates:
+            return super()._on_step()
+        log_path = self.log_path
+        with atomic_path(f"{log_path}.npz") as tmp:  # np.savez adds .npz to log_path
+            self.log_path = str(tmp)
+            try:
+                return super()._on_step()
+            finally:
+                self.log_path = log_path
+
+
 class BeliefImageCallback(BaseCallback):
     """After each evaluation: a picture of one episode of the current policy (trajectories over the GP std map)."""
 
@@ -176,7 +194,7 @@ def make_callbacks(
     if args.eval_freq > 0:
         eval_env = build_eval_env(config, seed + EVAL_SEED_OFFSET)
         callbacks.append(
-            EvalCallback(
+            AtomicEvalCallback(
                 eval_env,
                 n_eval_episodes=args.eval_episodes * eval_env.num_envs,
                 eval_freq=max(args.eval_freq // num_envs, 1),

@@ -16,15 +16,18 @@ import numpy as np
 import pytest
 import yaml
 from PIL import Image
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecMonitor
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
 
-from compass_sb3 import CompassPPO, demo
+from compass_sb3 import CompassPPO, demo, make_vec_env
 from compass_sb3.cli import main as cli_main
 from compass_sb3.enjoy import build_parser as enjoy_parser
 from compass_sb3.enjoy import find_model
 from compass_sb3.enjoy import main as enjoy_main
 from compass_sb3.registration import env_constructor
+from compass_sb3.train import AtomicEvalCallback
 from compass_sb3.train import main as train_main
 from compass_sb3.zoo import ConfigError, load_hyperparameters, parse_block
 
@@ -105,6 +108,24 @@ def test_config_yml_round_trips_with_the_overrides(trained):
     assert args["env"] == TINY and args["n_timesteps"] == 320 and args["conf_file"] == str(COMPASS_YML)
     assert args["hyperparams"] == ["n_epochs:1", "learning_rate:lin_3e-4"]
     assert args["env_kwargs"] == ["target_speed:0.5"] and args["trained_agent"] is None
+
+
+def test_evaluations_npz_is_replaced_whole_or_not_at_all(tmp_path):
+    class FailsAtTheSecondEvaluation(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.n_calls == 2:  # after SB3 has written the second evaluation's file
+                raise RuntimeError("crash")
+            return True
+
+    small = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=5)
+    model = CompassPPO("CompassPolicy", make_vec_env(1, small, seed=0), n_steps=5, batch_size=10, n_epochs=1,
+                       policy_kwargs=dict(d_model=32, n_heads=2), seed=0)  # fmt: skip
+    callback = AtomicEvalCallback(VecMonitor(make_vec_env(1, small, seed=1)), n_eval_episodes=2, eval_freq=5,
+                                  log_path=str(tmp_path), callback_after_eval=FailsAtTheSecondEvaluation())  # fmt: skip
+    with pytest.raises(RuntimeError, match="crash"):
+        model.learn(40, callback=callback)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["evaluations.npz"]  # no temporary file left
+    np.testing.assert_array_equal(np.load(tmp_path / "evaluations.npz")["timesteps"], [10])  # the first one, whole
 
 
 def test_the_final_model_loads_with_the_overrides_and_acts(trained):

@@ -85,11 +85,28 @@ def test_defaults_follow_the_paper_and_run_on_one_cpu_thread():
         (dict(torch_threads=True), "torch_threads"),
         (dict(lr_decay=float("nan")), "lr_decay"),
         (dict(reward_scale=0.0), "reward_scale"),
+        # SB3's own keywords, which SB3 accepts silently or refuses with a bare assertion
+        (dict(n_epochs=0), "n_epochs must be an integer >= 1, got 0"),
+        (dict(batch_size=1), "batch_size must be an integer >= 2, got 1"),
+        (dict(n_steps=2.5), "n_steps must be an integer >= 1, got 2.5"),
+        (dict(gamma=1.5), "gamma must be a number in \\[0, 1\\], got 1.5"),
+        (dict(gae_lambda=-0.1), "gae_lambda must be a number in \\[0, 1\\]"),
+        (dict(learning_rate=0.0), "learning_rate must be a number > 0 or a schedule"),
+        (dict(clip_range="0.2"), "clip_range must be a number > 0 or a schedule"),
+        (dict(ent_coef=-0.01), "ent_coef must be a number >= 0"),
+        (dict(max_grad_norm=0), "max_grad_norm must be a number > 0"),
     ],
 )
 def test_bad_hyperparameters_fail_at_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
         tiny_model(make_vec_env(1, SMALL, seed=0), **kwargs)
+
+
+def test_a_batch_size_given_on_load_is_checked_against_the_team(tmp_path):
+    env = make_vec_env(1, SMALL, seed=0)
+    tiny_model(env).save(tmp_path / "model.zip")
+    with pytest.raises(ValueError, match=f"batch_size \\(5\\) must be a multiple of M = {SMALL['n_agents']}"):
+        CompassPPO.load(tmp_path / "model.zip", env=env, batch_size=5)
 
 
 @pytest.mark.parametrize(

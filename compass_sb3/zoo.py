@@ -50,6 +50,8 @@ ZOO_KEYS = (
 )
 # Algorithm keywords the command line sets itself (--seed, --verbose, -tb), refused in a block.
 COMMAND_LINE_KEYS = {"seed": "--seed", "verbose": "--verbose", "tensorboard_log": "-tb"}
+# Arguments of a policy's constructor that the algorithm passes itself, never policy_kwargs.
+POLICY_POSITIONAL_ARGUMENTS = ("self", "observation_space", "action_space", "lr_schedule")
 # Keys whose value may be a ``lin_<initial>`` string, as in the zoo.
 SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
 # Names a policy_kwargs string may use besides literals.
@@ -150,9 +152,14 @@ def _algo_parameters(algo: type[CompassPPO]) -> dict[str, inspect.Parameter]:
     }  # fmt: skip
 
 
-def _check_type(where: str, key: str, value: Any, default: Any) -> None:
-    """``value`` must have the type of the keyword's default (ints where ints are expected, and so on)."""
+def _check_type(where: str, key: str, value: Any, parameter: inspect.Parameter) -> None:
+    """``value`` must have the type of the keyword's default (ints where ints are expected, and so on), or be None
+    where the keyword's annotation admits None (``torch_threads: int | None = 1``)."""
+    default = parameter.default
     if default is None or default is inspect.Parameter.empty or callable(default):
+        return
+    admits_none = "None" in str(parameter.annotation)  # annotations are strings (postponed evaluation)
+    if value is None and admits_none:
         return
     expected: tuple[type, ...]
     if isinstance(default, bool):
@@ -170,7 +177,7 @@ def _check_type(where: str, key: str, value: Any, default: Any) -> None:
     else:
         ok = isinstance(value, expected)
     if not ok:
-        names = " or ".join(t.__name__ for t in expected)
+        names = " or ".join([t.__name__ for t in expected] + ["None"] * admits_none)
         raise ConfigError(f"{where}: {key} must be {names}, got {value!r}")
 
 
@@ -195,8 +202,8 @@ def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], wher
     n_timesteps = block["n_timesteps"]
     if not is_real(n_timesteps) or n_timesteps < 1:
         raise ConfigError(f"{where}: n_timesteps must be a number >= 1, got {n_timesteps!r}")
-    if not isinstance(block["policy"], str):
-        raise ConfigError(f"{where}: policy must be a policy name such as 'CompassPolicy', got {block['policy']!r}")
+    if block["policy"] not in algo.policy_aliases:
+        raise ConfigError(f"{where}: policy must be one of {sorted(algo.policy_aliases)}, got {block['policy']!r}")
     if block.get("normalize", False):
         raise ConfigError(f"{where}: normalize is not supported (the observation holds indices and masks)")
     if block.get("frame_stack"):
@@ -212,10 +219,11 @@ def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], wher
         if key in SCHEDULE_KEYS and isinstance(value, str):
             value = parse_schedule(value, where, key)
         else:
-            _check_type(where, key, value, parameters[key].default)
+            _check_type(where, key, value, parameters[key])
         algo_kwargs[key] = value
     if "policy_kwargs" in block:
         algo_kwargs["policy_kwargs"] = parse_policy_kwargs(block["policy_kwargs"], where)
+        check_policy_kwargs(algo_kwargs["policy_kwargs"], block["policy"], algo, where)
     return Hyperparameters(
         env_id=env_id,
         n_envs=n_envs,
@@ -249,7 +257,7 @@ def parse_schedule(value: str, where: str, key: str) -> LinearSchedule | float:
 def parse_policy_kwargs(value: Any, where: str) -> dict[str, Any]:
     """A ``dict(...)`` string (or a YAML mapping) of literals and known names, never evaluated as code."""
     if isinstance(value, dict):
-        return {key: _resolve_name(item, where) for key, item in value.items()}
+        return {key: _resolve_name(item) for key, item in value.items()}
     if not isinstance(value, str):
         raise ConfigError(f"{where}: policy_kwargs must be a dict(...) string or a mapping, got {value!r}")
     try:
@@ -262,7 +270,17 @@ def parse_policy_kwargs(value: Any, where: str) -> dict[str, Any]:
     return parsed
 
 
-def _resolve_name(value: Any, where: str) -> Any:
+def check_policy_kwargs(policy_kwargs: dict[str, Any], policy: str, algo: type[CompassPPO], where: str) -> None:
+    """Refuse a policy keyword the block's policy does not take (a typo would otherwise fail at model construction)."""
+    parameters = inspect.signature(algo.policy_aliases[policy].__init__).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in parameters.values()):
+        return  # a policy that takes any keyword checks them itself
+    unknown = sorted(set(policy_kwargs) - set(parameters) | set(policy_kwargs) & set(POLICY_POSITIONAL_ARGUMENTS))
+    if unknown:
+        raise ConfigError(f"{where}: policy_kwargs: {unknown} are not keywords of {policy} (see docs/policy.md)")
+
+
+def _resolve_name(value: Any) -> Any:
     """A known name written as a string in a YAML mapping (``optimizer_class: th.optim.AdamW``) becomes the class."""
     if isinstance(value, str) and value in POLICY_KWARGS_NAMES:
         return POLICY_KWARGS_NAMES[value]

@@ -227,6 +227,11 @@ def test_overrides_update_the_block():
     }
 
 
+def test_a_keyword_whose_annotation_admits_none_takes_null(tmp_path):
+    path = write_config(tmp_path, yaml.safe_dump({TINY: {**tiny_block(), "torch_threads": None}}))
+    assert load_hyperparameters(path, TINY).algo_kwargs["torch_threads"] is None  # CompassPPO: torch's own setting
+
+
 def test_parse_block_round_trips_through_yaml():
     config = load_hyperparameters(COMPASS_YML, "PersistentMonitoringCPU-v0")
     again = parse_block(yaml.safe_load(yaml.safe_dump(config.raw)), config.env_id, CompassPPO, "config.yml")
@@ -252,6 +257,16 @@ BAD_BLOCKS = {
     "call": (tiny_block(policy_kwargs="dict(act=nn.ReLU())"), r"policy_kwargs may hold only literals"),
     "not-python": (tiny_block(policy_kwargs="dict(d_model=="), r"policy_kwargs is not a dict\(\.\.\.\) expression"),
     "env_kwargs-list": (tiny_block(env_kwargs=[1, 2]), r"env_kwargs must be a mapping"),
+    "policy-typo": (tiny_block(policy="CompassPolcy"), r"policy must be one of \['CnnPolicy', 'CompassPolicy'"),
+    "policy_kwargs-typo": (
+        tiny_block(policy_kwargs="dict(d_modl=32)"),
+        r"policy_kwargs: \['d_modl'\] are not keywords of CompassPolicy",
+    ),
+    "policy_kwargs-positional": (
+        tiny_block(policy_kwargs={"lr_schedule": 0.1}),
+        r"policy_kwargs: \['lr_schedule'\] are not keywords",
+    ),
+    "string-optional-int": (tiny_block(torch_threads="two"), r"torch_threads must be int or None, got 'two'"),
 }
 
 

@@ -253,11 +253,6 @@ class Iteration:
     rollout_s: float
     update_s: float
 
-    @property
-    def total_s(self) -> float:
-        """Rollout plus update time."""
-        return self.rollout_s + self.update_s
-
 
 @dataclass
 class TrainingResult:

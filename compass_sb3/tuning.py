@@ -27,6 +27,16 @@ MEDIAN_PRUNER_STARTUP_TRIALS = 2
 MEDIAN_PRUNER_WARMUP_EVALUATIONS = 1
 
 
+def d_model_choices(policy_kwargs: dict[str, Any]) -> list[int]:
+    """The ``d_model`` values of :data:`D_MODEL_CHOICES` that the block's ``n_heads`` divides; none is an error."""
+    n_heads = policy_kwargs.get("n_heads", DEFAULT_N_HEADS)
+    choices = [d for d in D_MODEL_CHOICES if d % n_heads == 0]
+    if not choices:
+        raise ValueError(f"-optimize: the block's n_heads ({n_heads}) divides none of the d_model values tried, "
+                         f"{list(D_MODEL_CHOICES)}; use a power of two up to {max(D_MODEL_CHOICES)}")  # fmt: skip
+    return choices
+
+
 def sample_compass_ppo_params(trial: Any, n_agents: int, policy_kwargs: dict[str, Any]) -> dict[str, Any]:
     """The search space: PPO's usual knobs and the network's size (batch sizes stay multiples of M).
 
@@ -34,7 +44,7 @@ def sample_compass_ppo_params(trial: Any, n_agents: int, policy_kwargs: dict[str
     tried among the values of :data:`D_MODEL_CHOICES` that ``n_heads`` divides.
     """
     n_heads = policy_kwargs.get("n_heads", DEFAULT_N_HEADS)
-    d_model = trial.suggest_categorical("d_model", [d for d in D_MODEL_CHOICES if d % n_heads == 0])
+    d_model = trial.suggest_categorical("d_model", d_model_choices(policy_kwargs))
     return {
         "learning_rate": trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True),
         "n_epochs": trial.suggest_int("n_epochs", 2, 6),
@@ -83,6 +93,7 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
     from compass_sb3.train import EVAL_SEED_OFFSET, build_eval_env, build_vec_env, next_experiment_folder, write_yaml
 
     algo = algorithm(args.algo)
+    d_model_choices(config.algo_kwargs.get("policy_kwargs", {}))  # before any folder or env exists
     save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
     save_path.mkdir(parents=True, exist_ok=True)
     sampler = {"random": optuna.samplers.RandomSampler, "tpe": optuna.samplers.TPESampler}[args.sampler](seed=seed)

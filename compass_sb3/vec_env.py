@@ -157,6 +157,8 @@ class CompassVecEnv(VecEnv):
         """Seed the next ``reset()``: env copy ``e`` gets ``seed + e``. Returns the seed of each index."""
         if seed is None:
             seed = int(np.random.randint(0, 2**31 - 1))  # noqa: NPY002 - as SB3, so that its global seeding applies
+        # Checked here, not at reset (gymnasium's error there would not say which seed): int() would cut 2.7 to 2.
+        require("seed", seed, is_integer(seed) and seed >= 0, "None or an integer >= 0")
         self._next_seed = int(seed)
         return [self._next_seed + i // self.agents_per_env for i in range(self.num_envs)]
 

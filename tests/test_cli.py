@@ -262,6 +262,13 @@ def test_optimizing_an_ablation_keeps_its_switch(tmp_path):
     assert config.algo_kwargs["policy_kwargs"].get("presence") is False
 
 
+def test_optimizing_a_block_whose_heads_fit_no_d_model_fails_before_any_output(tmp_path):
+    argv = train_args(tmp_path, "-optimize", "--n-trials", "1", "-params", 'policy_kwargs:"dict(n_heads=3)"')
+    message = system_exit_message(argv)
+    assert message.startswith("compass train: error: -optimize: the block's n_heads (3) divides none of")
+    assert not (tmp_path / "logs").exists()
+
+
 # ----------------------------------------------------------------------------------------- train: bad flags
 def test_unknown_algo_is_named(tmp_path):
     message = system_exit_message(train_args(tmp_path) + ["--algo", "a2c"])

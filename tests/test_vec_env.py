@@ -195,7 +195,15 @@ def test_vec_monitor_counts_one_episode_per_agent():
     assert episodes[0]["r"] == episodes[1]["r"] and episodes[2]["r"] == episodes[3]["r"]
 
 
-@pytest.mark.parametrize("kwargs, match", [(dict(n_envs=0), "n_envs"), (dict(num_cpus=-1), "num_cpus")])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(n_envs=0), "n_envs"),
+        (dict(num_cpus=-1), "num_cpus"),
+        (dict(seed=-1), "seed must be None or an integer >= 0, got -1"),
+        (dict(seed=2.7), "seed must be None or an integer >= 0, got 2.7"),  # not cut to 2
+    ],
+)
 def test_bad_arguments_name_themselves(kwargs, match):
     with pytest.raises(ValueError, match=match):
         make_vec_env(**{"env_kwargs": SMALL, **kwargs})

@@ -23,7 +23,7 @@ import torch
 
 from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
-from compass_sb3.evaluation import METHOD_SWITCHES, RunSpec, mean_se
+from compass_sb3.evaluation import METHOD_ENV_KWARGS, METHOD_SWITCHES, RunSpec, mean_se
 from compass_sb3.ppo import CompassPPO
 from compass_sb3.registration import PAPER_SETTING
 from compass_sb3.team_moves import draw_team_moves
@@ -62,7 +62,9 @@ def play(model_path: str, method: str, episodes: int, seed: int, distinct: bool)
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("model", help="a CompassPPO model file")
-    parser.add_argument("--method", default="compass", choices=sorted(METHOD_SWITCHES),
+    # As compass eval: agents that do not communicate cannot know their teammates' destinations.
+    communicating = sorted(m for m in METHOD_SWITCHES if METHOD_ENV_KWARGS.get(m, {}).get("communication") != "none")
+    parser.add_argument("--method", default="compass", choices=communicating,
                         help="the model's learned method (it sets the env keywords, as in compass eval)")  # fmt: skip
     parser.add_argument("--episodes", type=positive_int, default=20, help="paired episodes")
     parser.add_argument("--seed", type=int, default=300_000, help="seed of the first episode")

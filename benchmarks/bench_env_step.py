@@ -46,10 +46,10 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 
 from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
 from compass_sb3.envs.persistent_monitoring_v0 import GP_JITTER, PersistentMonitoringEnv  # noqa: E402
+from compass_sb3.registration import PAPER_SETTING  # noqa: E402
 
 DEFAULT_NODES = (100, 200, 400)
-N_AGENTS = 3
-N_TARGETS = 8
+N_AGENTS, N_TARGETS = PAPER_SETTING["n_agents"], PAPER_SETTING["n_targets"]
 # 60 episodes of 30 steps give 1800 timed steps and 60 resets per K; the default run takes about a minute on 2 cores.
 DEFAULT_EPISODES = 60
 DEFAULT_SEED = 0

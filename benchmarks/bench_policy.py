@@ -63,10 +63,9 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 from compass_sb3 import make_vec_env  # noqa: E402
 from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
 from compass_sb3.ppo import CompassPPO  # noqa: E402
+from compass_sb3.registration import PAPER_SETTING  # noqa: E402
 
-N_NODES = 200
-N_AGENTS = 3
-N_TARGETS = 8
+N_NODES, N_AGENTS, N_TARGETS = (PAPER_SETTING[key] for key in ("n_nodes", "n_agents", "n_targets"))
 ENV_KWARGS = dict(n_nodes=N_NODES, n_agents=N_AGENTS, n_targets=N_TARGETS)
 # About 200 timed team decisions: 7 episodes of the default budget of 30 steps give 210.
 DEFAULT_DECISIONS = 200

@@ -495,7 +495,10 @@ def table2(rows: list[dict[str, Any]], n_nodes: int, n_agents: int, runs: int, w
     present = sorted(
         (m for m in in_rows if base_method(m) in ABLATIONS), key=lambda m: (ABLATIONS.index(base_method(m)), m)
     )
-    lines = ["| Variant | " + " | ".join(label for _, label, _ in TABLE2_METRICS) + " |", "|---|" + "---:|" * 3]
+    lines = [
+        "| Variant | " + " | ".join(label for _, label, _ in TABLE2_METRICS) + " |",
+        "|---|" + "---:|" * len(TABLE2_METRICS),
+    ]
     best = {}
     for name, _, lower in TABLE2_METRICS:
         means = {m: _mean_std(_select(rows, method=m), name)[0] for m in present}

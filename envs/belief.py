@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 
 SQRT3 = np.sqrt(3.0)
+# Added to the kernel's diagonal (scikit-learn's ``alpha``): keeps the kernel matrix of near-duplicate rows invertible.
+GP_JITTER = 1e-6
 
 # Incremental inverse updates accumulate round-off; a fresh inverse every this many updates bounds the drift
 # (measured: < 1e-10 after 500 steps without it, so this is a safety margin, not a correction that matters).
@@ -46,7 +48,7 @@ class TargetBeliefs:
         space_length_scale: float,
         time_length_scale: float,
         window: float,
-        jitter: float = 1e-6,
+        jitter: float = GP_JITTER,
     ) -> None:
         self.n_targets = n_targets
         self.space_length_scale = space_length_scale

@@ -102,7 +102,7 @@ from gymnasium.utils import EzPickle, seeding
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from compass_sb3.envs.belief import TargetBeliefs
+from compass_sb3.envs.belief import GP_JITTER, TargetBeliefs
 from compass_sb3.envs.graph import (
     FEASIBILITY_TRIES,
     LAPLACIAN_ENCODING_DIM,
@@ -123,7 +123,6 @@ PAPER_FINAL_REWARD_WEIGHTS = (1.5, 0.4, 0.1)
 WINDOW_LENGTH_SCALES = 2.0
 # Shortest-path distances to the nearest agent are clipped here (about the side of the square).
 AGENT_DISTANCE_CLIP = 1.0
-GP_JITTER = 1e-6
 DETECTION_POSITIONS = ("target", "agent")
 # Where the information gain is measured: over the graph's nodes (paper) or at the targets' true positions (ours).
 INFO_GAIN_SITES = ("nodes", "targets")

@@ -29,7 +29,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
 
@@ -265,8 +265,15 @@ class CompassPPO(PPO):
         self.logger.record("compass/curriculum_progress", self.progress)
         super().dump_logs(iteration)
 
-    def learn(self, total_timesteps: int, callback=None, log_interval: int = 1, tb_log_name: str = "CompassPPO",
-              reset_num_timesteps: bool = True, progress_bar: bool = False) -> CompassPPO:  # fmt: skip
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "CompassPPO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> CompassPPO:
         """SB3's ``learn``; TensorBoard runs are named ``CompassPPO_<n>``."""
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 

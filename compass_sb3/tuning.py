@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.vec_env import VecEnv
 
 from compass_sb3.files import atomic_path
 from compass_sb3.zoo import Hyperparameters, algorithm, format_policy_kwargs, parse_block
@@ -59,7 +60,7 @@ def sample_compass_ppo_params(trial: Any, n_agents: int, policy_kwargs: dict[str
 class TrialEvalCallback(EvalCallback):
     """Evaluate, report to the trial, and stop a trial the pruner gives up on."""
 
-    def __init__(self, eval_env, trial: Any, n_eval_episodes: int, eval_freq: int) -> None:
+    def __init__(self, eval_env: VecEnv, trial: Any, n_eval_episodes: int, eval_freq: int) -> None:
         super().__init__(eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, deterministic=False, verbose=0)
         self.trial = trial
         self.evaluations_done = 0

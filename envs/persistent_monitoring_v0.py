@@ -99,7 +99,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle, seeding
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from compass_sb3.envs.belief import GP_JITTER, TargetBeliefs
@@ -136,9 +136,12 @@ EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # Node indices travel as int16 in the per-node neighbour table of the observation.
 MAX_NODES = np.iinfo(np.int16).max
 OBS_DTYPES = {"float16": np.float16, "float32": np.float32}
+# What reset and step return per agent: observations and infos.
+Observations = dict[str, dict[str, np.ndarray]]
+Infos = dict[str, dict[str, Any]]
 
 
-def env(**kwargs: Any):
+def env(**kwargs: Any) -> AECEnv:
     """The AEC version of the environment (PettingZoo's ``parallel_to_aec``)."""
     return parallel_to_aec(parallel_env(**kwargs))
 
@@ -335,7 +338,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         return self._action_space
 
     # ------------------------------------------------------------------------------------------------- API
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[Observations, Infos]:
         if seed is not None or self._np_random is None:
             self._np_random, _ = seeding.np_random(seed)
         rng = self._np_random
@@ -371,7 +374,9 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             self.render()
         return self._observations(), infos
 
-    def step(self, actions: dict[str, Any]):
+    def step(
+        self, actions: dict[str, Any]
+    ) -> tuple[Observations, dict[str, float], dict[str, bool], dict[str, bool], Infos]:
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         moves = self._validated_moves(actions)
@@ -435,7 +440,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         """The centralized state: true target positions and velocities, agent coordinates, remaining budget."""
         return self._state
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without a render_mode; set render_mode at construction")
             return None

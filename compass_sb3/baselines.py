@@ -231,10 +231,10 @@ class AuctionPolicy(TeamPolicy):
             bids[:, j] = -np.inf
         # Agents left over take the most uncertain free nodes (summed std), nearest first.
         uncertainty = std_now.sum(1)
-        for m, agent in enumerate(agents):
+        for i, agent in enumerate(agents):
             if agent in goals:
                 continue
-            score = uncertainty * np.exp(-self.graph.distances[nodes[m]] / AUCTION_DISTANCE_SCALE)
+            score = uncertainty * np.exp(-self.graph.distances[nodes[i]] / AUCTION_DISTANCE_SCALE)
             score[list(taken_nodes)] = -np.inf
             goal = int(np.argmax(score))
             goals[agent] = goal

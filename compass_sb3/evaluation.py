@@ -31,7 +31,7 @@ import re
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -232,7 +232,7 @@ def read_results(path: Path) -> list[dict[str, Any]]:
     count twice in the means and shrink the standard errors."""
     if not path.is_file():
         return []
-    rows = {}
+    rows: dict[tuple[Any, ...], dict[str, Any]] = {}
     with path.open(newline="") as stream:
         for row in csv.DictReader(stream):
             parsed = _parse_row(row)
@@ -245,13 +245,14 @@ def _parse_row(row: dict[str, str | None]) -> dict[str, Any] | None:
     """A well-formed row with its numbers, or None: every field present, numeric, one Avg Unc per step."""
     if len(row) != len(RESULT_COLUMNS) or any(value in (None, "") for value in row.values()):
         return None
-    parsed: dict[str, Any] = dict(row)
+    fields = cast(dict[str, str], row)  # no value is None (checked above)
+    parsed: dict[str, Any] = dict(fields)
     try:
         for name in ("n_nodes", "n_agents", "n_targets", "budget", "run", "seed"):
-            parsed[name] = int(row[name])
+            parsed[name] = int(fields[name])
         for name in (*EPISODE_METRICS, "team_return", "inference_ms"):
-            parsed[name] = float(row[name])
-        parsed["unc_over_time"] = np.array([float(u) for u in row["unc_over_time"].split()])
+            parsed[name] = float(fields[name])
+        parsed["unc_over_time"] = np.array([float(u) for u in fields["unc_over_time"].split()])
     except ValueError:
         return None
     if not is_method_name(parsed["method"]) or len(parsed["unc_over_time"]) != parsed["budget"] + 1:
@@ -473,7 +474,7 @@ def table1(rows: list[dict[str, Any]], methods: list[str], nodes: list[int], age
             for a in agents:
                 means = {m: _mean_std(stats[(m, a)], name)[0] for m in methods if stats[(m, a)]}
                 if means:
-                    best[a] = (min if lower_is_better else max)(means, key=means.get)
+                    best[a] = (min if lower_is_better else max)(means, key=means.__getitem__)
             cells = []
             for m in methods:
                 for a in agents:
@@ -503,7 +504,7 @@ def table2(rows: list[dict[str, Any]], n_nodes: int, n_agents: int, runs: int, w
     for name, _, lower in TABLE2_METRICS:
         means = {m: _mean_std(_select(rows, method=m), name)[0] for m in present}
         if means:
-            best[name] = (min if lower else max)(means, key=means.get)
+            best[name] = (min if lower else max)(means, key=means.__getitem__)
     for m in present:
         selected = _select(rows, method=m)
         cells = [_cell(*_mean_std(selected, name), with_std, 1 if "visits" in name else 2, best.get(name) == m)
@@ -636,7 +637,7 @@ def check_folder_record(
     table. (A record from before ``--distinct-destinations`` holds runs without it.)
     """
     path = out / FOLDER_RECORD
-    new = {"env_kwargs": env_kwargs, "seed": seed, "distinct_destinations": distinct_destinations}
+    new: dict[str, Any] = {"env_kwargs": env_kwargs, "seed": seed, "distinct_destinations": distinct_destinations}
     record = json.loads(path.read_text()) if path.is_file() else new
     record.setdefault("models", {})
     record.setdefault("distinct_destinations", False)

@@ -22,13 +22,14 @@ import os
 import pathlib
 from collections import deque
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
@@ -145,7 +146,8 @@ class CompassPPO(PPO):
         self.lr_decay = lr_decay
         self.curriculum = curriculum
         self.curriculum_steps = curriculum_steps
-        self.reward_weights = tuple(reward_weights)
+        w_info, w_cov, w_path = reward_weights  # a list from a config file, too
+        self.reward_weights = (w_info, w_cov, w_path)
         self.reward_scale = float(reward_scale)
         self.torch_threads = torch_threads
         self.schedule = LinearCurriculum()
@@ -156,7 +158,8 @@ class CompassPPO(PPO):
             rollout_buffer_kwargs = {"team_size": self.team_size, **(rollout_buffer_kwargs or {})}
         super().__init__(
             policy,
-            env,
+            # SB3's load passes env=None (BaseAlgorithm's hint allows it, PPO's omits it)
+            env,  # type: ignore[arg-type]
             learning_rate=learning_rate,
             n_steps=n_steps,
             batch_size=batch_size,
@@ -239,9 +242,10 @@ class CompassPPO(PPO):
     def collect_rollouts(
         self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int
     ) -> bool:
-        env.set_weights(self.current_reward_weights())
-        env.reward_scale = self.reward_scale  # (a loaded model's own value, not the constructor default)
-        return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
+        team_env = cast(TeamRewardWrapper, env)  # SB3 passes self.env, wrapped by __init__ and set_env
+        team_env.set_weights(self.current_reward_weights())
+        team_env.reward_scale = self.reward_scale  # (a loaded model's own value, not the constructor default)
+        return super().collect_rollouts(team_env, callback, rollout_buffer, n_rollout_steps)
 
     # ---------------------------------------------------------------------------------------- statistics
     def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
@@ -302,8 +306,11 @@ class CompassPPO(PPO):
         self.policy.set_training_mode(False)
         with torch.no_grad():
             distribution = self.policy.get_distribution(batch)
+            actions: list[int] | np.ndarray
             if distinct_destinations:
-                probabilities, destinations = distribution.distribution.probs.cpu(), stacked["neighbors"]
+                # the env's moves are a Discrete space, whose SB3 distribution is one torch Categorical
+                categorical = cast(CategoricalDistribution, distribution).distribution
+                probabilities, destinations = categorical.probs.cpu(), stacked["neighbors"]
                 actions = draw_team_moves(probabilities, destinations, distinct=True, deterministic=deterministic)
             else:
                 actions = distribution.get_actions(deterministic=deterministic).cpu().numpy()

@@ -39,4 +39,6 @@ def env_constructor(env_id: str, **env_kwargs: Any) -> Callable[[], Any]:
     if env_id not in gymnasium.registry:
         raise ValueError(f"unknown env id {env_id!r}; compass_sb3 registers {sorted(ENV_IDS)}")
     spec = gymnasium.spec(env_id)
+    if not isinstance(spec.entry_point, str):  # ours are all "module:function"; another package's id may differ
+        raise ValueError(f"env id {env_id!r} has no 'module:function' entry point: {spec.entry_point!r}")
     return functools.partial(load_env_creator(spec.entry_point), **{**spec.kwargs, **env_kwargs})

@@ -17,7 +17,7 @@ import argparse
 import importlib.resources
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import yaml
@@ -28,6 +28,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from compass_sb3.curriculum import TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
+from compass_sb3.ppo import CompassPPO
 from compass_sb3.registration import env_constructor
 from compass_sb3.validation import positive_int
 from compass_sb3.vec_env import make_vec_env
@@ -157,10 +158,11 @@ class BeliefImageCallback(BaseCallback):
         self.seed = seed
 
     def _on_step(self) -> bool:
+        model = cast(CompassPPO, self.model)  # train() attaches this callback to a CompassPPO only
         env = self.env_fn()
         observations, _ = env.reset(seed=self.seed)
         while env.agents:
-            observations, *_ = env.step(self.model.act(observations, deterministic=False))
+            observations, *_ = env.step(model.act(observations, deterministic=False))
         self.logger.record("eval/belief_map", Image(env.render(), "HWC"), exclude=("stdout", "log", "json", "csv"))
         env.close()
         return True

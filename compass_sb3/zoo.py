@@ -145,7 +145,7 @@ def _algo_parameters(algo: type[CompassPPO]) -> dict[str, inspect.Parameter]:
     parameters: dict[str, inspect.Parameter] = {}
     for cls in reversed(algo.__mro__):
         if "__init__" in vars(cls):
-            parameters.update(inspect.signature(cls.__init__).parameters)
+            parameters.update(inspect.signature(vars(cls)["__init__"]).parameters)
     return {
         name: p for name, p in parameters.items()
         if name not in ("self", "policy", "env", "kwargs", "_init_setup_model") and p.kind is not p.VAR_KEYWORD
@@ -298,7 +298,10 @@ def _literal(node: ast.AST, where: str, text: str) -> Any:
     if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict" and not node.args:
         return {keyword.arg: _literal(keyword.value, where, text) for keyword in node.keywords}
     if isinstance(node, ast.Dict):
-        return {_literal(k, where, text): _literal(v, where, text) for k, v in zip(node.keys, node.values, strict=True)}
+        keys = [key for key in node.keys if key is not None]  # None: a ``**mapping`` entry, not a literal
+        if len(keys) != len(node.keys):
+            raise ConfigError(f"{where}: policy_kwargs may hold only literals and known names: {text!r}")
+        return {_literal(k, where, text): _literal(v, where, text) for k, v in zip(keys, node.values, strict=True)}
     if isinstance(node, (ast.List, ast.Tuple)):
         items = [_literal(item, where, text) for item in node.elts]
         return items if isinstance(node, ast.List) else tuple(items)

@@ -16,6 +16,7 @@ oldest rows (the sliding time window) uses the inverse of a leading block. Neith
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 SQRT3 = np.sqrt(3.0)
 # Added to the kernel's diagonal (scikit-learn's ``alpha``): keeps the kernel matrix of near-duplicate rows invertible.
@@ -168,7 +169,7 @@ class TargetBeliefs:
             self._alpha = np.einsum("jab,jb->ja", self.precision, self.values) * self.member
         return self._alpha
 
-    def cross_covariance(self, row_sq_dist_space: np.ndarray, times: np.ndarray) -> np.ndarray:
+    def cross_covariance(self, row_sq_dist_space: np.ndarray, times: ArrayLike) -> np.ndarray:
         """Kernel between the rows and query points given their spatial squared distances.
 
         :param row_sq_dist_space: (n, Q) squared spatial distances between rows and query points
@@ -180,17 +181,15 @@ class TargetBeliefs:
         scaled = row_sq_dist_space[:, None, :] / self.space_length_scale**2 + d_time[:, :, None]
         return matern32(scaled).reshape(self.n_rows, len(times) * row_sq_dist_space.shape[1])
 
-    def predict_from_cross(self, cross: np.ndarray, return_var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def predict_from_cross(self, cross: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of every target at query points, from :meth:`cross_covariance`.
 
-        :return: mean (N, Q) and variance (N, Q) (``None`` when ``return_var`` is False)
+        :return: mean (N, Q) and variance (N, Q)
         """
         if self.n_rows == 0:
             shape = (self.n_targets, cross.shape[1])
-            return np.zeros(shape), (np.ones(shape) if return_var else None)
+            return np.zeros(shape), np.ones(shape)
         mean = self.alpha @ cross
-        if not return_var:
-            return mean, None
         n_targets, n = self.n_targets, self.n_rows
         # The cross-covariance is shared by all targets, so one (N n, n) x (n, Q) product serves them all.
         weighted = (self._masked_precision().reshape(n_targets * n, n) @ cross).reshape(n_targets, n, -1)
@@ -201,13 +200,13 @@ class TargetBeliefs:
         """(N, n, n) the inverses with the dummy (non-member) rows and columns zeroed."""
         return self.precision * (self.member[:, :, None] & self.member[:, None, :])
 
-    def predict_at_query_points(self, times, return_var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def predict_at_query_points(self, times: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at the query points for each time in ``times``: (N, T * Q), time-major."""
-        return self.predict_from_cross(self.cross_covariance(self._row_query_sq_dist, times), return_var)
+        return self.predict_from_cross(self.cross_covariance(self._row_query_sq_dist, times))
 
-    def predict(self, xy: np.ndarray, t: float, return_var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def predict(self, xy: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of every target at points ``xy`` (Q, 2) at time ``t``."""
-        return self.predict_from_cross(self.cross_covariance(self._sq_dist_to_points(xy), [t]), return_var)
+        return self.predict_from_cross(self.cross_covariance(self._sq_dist_to_points(xy), [t]))
 
     def _sq_dist_to_points(self, xy: np.ndarray) -> np.ndarray:
         """(n, Q) squared spatial distances between the rows and points ``xy`` (Q, 2)."""

@@ -36,7 +36,7 @@ class PooledHistory:
         self.length = length
         self.stride = stride
         self.dtype = dtype
-        self.groups = np.zeros((n_nodes, length // stride, n_features), dtype=dtype)
+        self.groups: np.ndarray = np.zeros((n_nodes, length // stride, n_features), dtype=dtype)
         self._group_sum = np.zeros((n_nodes, n_features), dtype=np.float32)
         self.reset()
 

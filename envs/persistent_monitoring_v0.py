@@ -93,7 +93,7 @@ See :class:`PersistentMonitoringEnv`.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium
 import numpy as np
@@ -116,6 +116,9 @@ from compass_sb3.envs.metrics import belief_metrics, metric_grid
 from compass_sb3.envs.rendering import Scene, draw, map_grid
 from compass_sb3.envs.targets import TargetRoutes
 from compass_sb3.validation import is_integer, is_real, require
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 # The paper's reward weights at the end of its curriculum (rho = 1): alpha_info, alpha_cov, alpha_path.
 PAPER_FINAL_REWARD_WEIGHTS = (1.5, 0.4, 0.1)
@@ -183,7 +186,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     :param render_target: target whose GP std the picture shows; None shows the mean std over all targets
     """
 
-    metadata = {
+    metadata: dict[str, Any] = {
         "name": "persistent_monitoring_v0",
         "render_modes": ["human", "rgb_array"],
         "render_fps": 4,
@@ -304,7 +307,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         ]
         self._metric_grid = metric_grid()
         self._np_random: np.random.Generator | None = None
-        self._figure = None
+        self._figure: Figure | None = None
 
     def _new_belief(self) -> TargetBeliefs:
         window = WINDOW_LENGTH_SCALES * self.time_length_scale
@@ -365,7 +368,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._update_features(
             self._belief.predict_at_query_points([self.time, self.time + self.horizon]) if shared else None
         )
-        infos = {agent: {} for agent in self.agents}
+        infos: Infos = {agent: {} for agent in self.agents}
         if self.track_metrics:
             metrics = self._accumulate_metrics()
             for info in infos.values():
@@ -404,6 +407,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         if self.info_gain_at == "targets":
             info_gain = float((target_var_before - self._variance_at_targets()).sum())
         else:
+            assert team_prediction is not None  # predicted above whenever info_gain_at == "nodes"
             var_after = team_prediction[1][:, : self.n_nodes]
             info_gain = float((var_before - var_after).sum(0).mean())
         # An agent's observation is redundant where the belief is already certain; an agent that ends on the node of
@@ -416,7 +420,11 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         path_penalty = float(move_lengths.sum())
         w_info, w_cov, w_path = self.reward_weights
         reward = w_info * info_gain - w_cov * coverage_penalty - w_path * path_penalty
-        step_info = {"info_gain": info_gain, "coverage_penalty": coverage_penalty, "path_penalty": path_penalty}
+        step_info: dict[str, float | dict[str, float]] = {
+            "info_gain": info_gain,
+            "coverage_penalty": coverage_penalty,
+            "path_penalty": path_penalty,
+        }
         if self.track_metrics:
             step_info["metrics"] = self._accumulate_metrics()
 
@@ -552,6 +560,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             later (time-major); read only when the team's measurements are shared (None otherwise)
         """
         if self.communication == "shared":
+            assert team_prediction is not None  # reset and step predict whenever the measurements are shared
             predictions = [team_prediction]
             observers = [self.agent_nodes]
         else:

@@ -6,8 +6,12 @@ Matplotlib is imported only when a frame is drawn, so that training never pays f
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 # Resolution of the uncertainty map drawn under the graph.
 MAP_RESOLUTION = 60
@@ -45,7 +49,7 @@ def map_grid(resolution: int = MAP_RESOLUTION) -> np.ndarray:
     return np.stack([xx.ravel(), yy.ravel()], axis=1)
 
 
-def draw(scene: Scene, figure=None) -> np.ndarray:
+def draw(scene: Scene, figure: Figure | None = None) -> np.ndarray:
     """Draw ``scene`` (on ``figure`` if given, else a new Agg figure) and return it as an (H, W, 3) uint8 image."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import LineCollection
@@ -66,20 +70,26 @@ def draw(scene: Scene, figure=None) -> np.ndarray:
     ends = scene.neighbors[scene.neighbor_mask]
     starts = np.repeat(np.arange(len(scene.positions)), scene.neighbor_mask.sum(1))
     edges = np.stack([scene.positions[starts], scene.positions[ends]], axis=1)
-    ax.add_collection(LineCollection(edges, colors="white", linewidths=0.3, alpha=0.35))
-    ax.scatter(*scene.positions.T, s=6, c="white", alpha=0.7, zorder=2)
+    # a list of (2, 2) segments: the stub types segments as a Sequence, which an (E, 2, 2) array is not
+    ax.add_collection(LineCollection(list(edges), colors="white", linewidths=0.3, alpha=0.35))
+    # x and y named (not *positions.T), so that the type checker sees which arguments they fill
+    node_x, node_y = scene.positions.T
+    ax.scatter(node_x, node_y, s=6, c="white", alpha=0.7, zorder=2)
     for m, path in enumerate(scene.trajectories):
         colour = AGENT_COLOURS[m % len(AGENT_COLOURS)]
         xy = scene.positions[path]
         ax.plot(*xy.T, "-", color=colour, linewidth=1.6, zorder=3)
         ax.add_patch(Circle(xy[-1], scene.sensing_radius, fill=False, color=colour, linewidth=1.2, zorder=3))
-        ax.scatter(*xy[-1], s=60, color=colour, edgecolors="black", zorder=4, label=f"agent {m}")
-    ax.scatter(*scene.target_positions.T, marker="*", s=140, c="yellow", edgecolors="black", zorder=5, label="targets")
+        ax.scatter(xy[-1, 0], xy[-1, 1], s=60, color=colour, edgecolors="black", zorder=4, label=f"agent {m}")
+    target_x, target_y = scene.target_positions.T
+    ax.scatter(target_x, target_y, marker="*", s=140, c="yellow", edgecolors="black", zorder=5, label="targets")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title(scene.title)
     ax.legend(loc="upper right", fontsize=7, framealpha=0.7)
-    fig.canvas.draw()
-    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    # Agg draws it: the canvas made above, or pyplot's in human mode (its Agg-based backends)
+    canvas = cast(FigureCanvasAgg, fig.canvas)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()

@@ -9,11 +9,11 @@ are equal, the group is encoded once and its agents read the same node embedding
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal, cast, overload
 
 import torch
 from gymnasium import spaces
-from stable_baselines3.common.distributions import Distribution
+from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
@@ -142,7 +142,10 @@ class CompassPolicy(ActorCriticPolicy):
         self.networks = nn.ModuleList(
             CompassNetwork(self.layout, encoder_kwargs, state_size, n_agent_embeddings) for _ in range(n_networks)
         )
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        # Optimizer's own __init__ takes no lr, every optimizer class does (SB3's ActorCriticPolicy ignores it too)
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -175,6 +178,9 @@ class CompassPolicy(ActorCriticPolicy):
                 return 1
         return m
 
+    def _network(self, index: int) -> CompassNetwork:
+        return cast(CompassNetwork, self.networks[index])  # _build fills the list with CompassNetworks
+
     def _network_outputs(
         self, network: CompassNetwork, obs: dict[str, torch.Tensor], with_values: bool
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -184,32 +190,42 @@ class CompassPolicy(ActorCriticPolicy):
         values = network.critic(nodes, obs, group) if with_values else None
         return network.actor(nodes, obs, group), values
 
+    # The overloads tell callers that the values are there unless they ask for none.
+    @overload
+    def logits_and_values(
+        self, obs: PyTorchObs, with_values: Literal[True] = True
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
+    @overload
+    def logits_and_values(self, obs: PyTorchObs, with_values: Literal[False]) -> tuple[torch.Tensor, None]: ...
+    @overload
+    def logits_and_values(self, obs: PyTorchObs, with_values: bool) -> tuple[torch.Tensor, torch.Tensor | None]: ...
     def logits_and_values(self, obs: PyTorchObs, with_values: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Move logits (B, A), masked, and values (B, 1) (None without ``with_values``) of per-agent observations.
 
         Acting needs no values, and the actor reads no size that depends on K or M, so a policy acts in graphs and
         teams of other sizes than it was trained on (agents beyond its networks reuse them, ``agent_id`` modulo).
         """
-        obs = preprocess_obs(obs, self.observation_space, normalize_images=False)
+        # a dict of tensors: __init__ accepts only the env's Dict observation space
+        obs = cast(dict[str, torch.Tensor], preprocess_obs(obs, self.observation_space, normalize_images=False))
         if self.share_parameters:
-            return self._network_outputs(self.networks[0], obs, with_values)
+            return self._network_outputs(self._network(0), obs, with_values)
         agent_id = obs["agent_id"].long().reshape(-1) % len(self.networks)
         batch = agent_id.shape[0]
         logits = obs["action_mask"].new_empty((batch, obs["action_mask"].shape[-1]))
         values = obs["action_mask"].new_empty((batch, 1)) if with_values else None
-        for m, network in enumerate(self.networks):
+        for m in range(len(self.networks)):
             rows = torch.nonzero(agent_id == m).reshape(-1)
             if len(rows):
                 subset = {key: value[rows] for key, value in obs.items()}
-                logits[rows], subset_values = self._network_outputs(network, subset, with_values)
-                if values is not None:
+                logits[rows], subset_values = self._network_outputs(self._network(m), subset, with_values)
+                if values is not None and subset_values is not None:  # both there with with_values, else neither
                     values[rows] = subset_values
         return logits, values
 
     # -------------------------------------------------------------------------------------- SB3 interface
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         logits, values = self.logits_and_values(obs)
-        distribution = self.action_dist.proba_distribution(action_logits=logits)
+        distribution = self._distribution(logits)
         actions = distribution.get_actions(deterministic=deterministic)
         return actions, values, distribution.log_prob(actions)
 
@@ -217,12 +233,16 @@ class CompassPolicy(ActorCriticPolicy):
         self, obs: PyTorchObs, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         logits, values = self.logits_and_values(obs)
-        distribution = self.action_dist.proba_distribution(action_logits=logits)
+        distribution = self._distribution(logits)
         return values, distribution.log_prob(actions), distribution.entropy()
 
-    def get_distribution(self, obs: PyTorchObs) -> Distribution:
+    def _distribution(self, logits: torch.Tensor) -> CategoricalDistribution:
+        # categorical: __init__ accepts only a Discrete action space
+        return cast(CategoricalDistribution, self.action_dist).proba_distribution(action_logits=logits)
+
+    def get_distribution(self, obs: PyTorchObs) -> CategoricalDistribution:
         logits, _ = self.logits_and_values(obs, with_values=False)
-        return self.action_dist.proba_distribution(action_logits=logits)
+        return self._distribution(logits)
 
     def predict_values(self, obs: PyTorchObs) -> torch.Tensor:
         return self.logits_and_values(obs)[1]

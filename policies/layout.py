@@ -66,7 +66,12 @@ class ObservationLayout:
         missing = [key for key in REQUIRED_KEYS if key not in space.spaces]
         if missing:
             raise ValueError(f"{where}; the observation space lacks {missing}")
-        shapes = {key: space[key].shape for key in REQUIRED_KEYS}
+        shapes: dict[str, tuple[int, ...]] = {}
+        for key in REQUIRED_KEYS:
+            shape = space[key].shape
+            if shape is None:  # a space of no fixed shape (Graph, Sequence, a nested Dict, ...)
+                raise ValueError(f"{where}; {key} must be an array space, got {space[key]}")
+            shapes[key] = shape
         history = shapes["node_history"]
         if len(history) != 3 or (history[2] - 1) % 4 != 0:
             raise ValueError(f"{where}; node_history must be (K, H', 4N + 1), got {history}")

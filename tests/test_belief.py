@@ -268,16 +268,6 @@ def test_variance_stays_in_unit_interval():
         assert np.all((var >= 0.0) & (var <= 1.0 + 1e-12))
 
 
-def test_predict_without_variance_returns_same_mean():
-    rng = np.random.default_rng(13)
-    beliefs = make_beliefs()
-    beliefs.set_query_points(rng.random((8, 2)))
-    beliefs.add(*random_batch(rng, 0.0))
-    mean, var = beliefs.predict_at_query_points([0.1], return_var=False)
-    assert var is None
-    np.testing.assert_array_equal(mean, beliefs.predict_at_query_points([0.1])[0])
-
-
 def test_add_of_no_rows_changes_nothing():
     rng = np.random.default_rng(14)
     beliefs = make_beliefs()

@@ -1,4 +1,4 @@
-"""Packaging and code health: the wheel's layout, the public API, lint."""
+"""Packaging and code health: the wheel's layout, the public API, lint, types."""
 
 import shutil
 import subprocess
@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# setup.cfg's mypy_path: links that give envs/ and policies/ their installed names (compass_sb3.envs, ...)
+MYPY_LINK_TREE = ROOT / "build" / "mypy_path" / "compass_sb3"
 
 
 def test_wheel_installs_envs_and_policies_inside_the_namespace(tmp_path):
@@ -48,3 +50,22 @@ def test_public_api_imports():
 def test_ruff_is_clean():
     result = subprocess.run(["ruff", "check", str(ROOT)], capture_output=True, text=True)
     assert result.returncode == 0, result.stdout
+
+
+def _make_mypy_link_tree() -> None:
+    """mypy follows neither package_dir nor the editable install's import hook; these links stand in for them."""
+    MYPY_LINK_TREE.mkdir(parents=True, exist_ok=True)
+    for name in ("envs", "policies"):
+        link = MYPY_LINK_TREE / name
+        if not link.is_symlink():
+            link.symlink_to(Path("..", "..", "..", name), target_is_directory=True)
+
+
+def test_mypy_is_clean():
+    try:
+        _make_mypy_link_tree()
+    except OSError as error:  # no symlinks on this file system (or for this Windows user)
+        pytest.skip(f"cannot link {MYPY_LINK_TREE}: {error}")
+    command = [sys.executable, "-m", "mypy", "--config-file", str(ROOT / "setup.cfg")]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr

@@ -328,7 +328,13 @@ def check_communication(methods: list[str], settings: list[RunSpec]) -> None:
 
 
 def check_plan(methods: list[str], models: dict[str, str], settings: list[RunSpec]) -> list[str]:
-    """Fail before any run on an unknown method, an impossible setting or an unusable model; return what runs."""
+    """Fail before any run on an unknown method, an impossible setting or an unusable model; return what runs.
+
+    :param methods: the methods of ``--methods``
+    :param models: model file of each learned method (``--models``)
+    :param settings: one run of each setting, whose env keywords are checked by building its env
+    :return: the methods that run (a learned method without a model file is skipped, with a message)
+    """
     from compass_sb3.envs import persistent_monitoring_v0
     from compass_sb3.policies import CompassPolicy
 
@@ -410,7 +416,14 @@ def plan_runs(args: argparse.Namespace, methods: list[str]) -> list[RunSpec]:
 
 
 def run_all(specs: list[RunSpec], models: dict[str, str], out: Path, workers: int, progress: bool) -> int:
-    """Run what ``runs.csv`` lacks; returns how many runs failed (written to ``errors.csv``)."""
+    """Run what ``runs.csv`` lacks; returns how many runs failed (written to ``errors.csv``).
+
+    :param specs: every run of the evaluation (:func:`plan_runs`)
+    :param models: model file of each learned method
+    :param out: the output folder
+    :param workers: worker processes
+    :param progress: show a progress bar
+    """
     done = {tuple(row[c] for c in KEY_COLUMNS) for row in read_results(out / "runs.csv")}
     todo = [spec for spec in specs if spec.key() not in done]
     print(f"{len(specs) - len(todo)} of {len(specs)} runs already in {out / 'runs.csv'}; running {len(todo)}")
@@ -463,7 +476,16 @@ def _cell(mean: float, std: float, with_std: bool, digits: int, bold: bool) -> s
 
 def table1(rows: list[dict[str, Any]], methods: list[str], nodes: list[int], agents: list[int], runs: int,
            default_nodes: int, with_std: bool) -> str:  # fmt: skip
-    """The paper's Table I: metrics x K rows, method x M columns, the best of each column group in bold."""
+    """The paper's Table I: metrics x K rows, method x M columns, the best of each column group in bold.
+
+    :param rows: rows of ``runs.csv`` (:func:`read_results`)
+    :param methods: the methods, in column order
+    :param nodes: the graph sizes K, in row order
+    :param agents: the team sizes M
+    :param runs: runs per setting (the first ``runs`` of each; the default setting may hold more, for Fig. 3)
+    :param default_nodes: K of the inference-time row
+    :param with_std: cells show mean ± std instead of the mean
+    """
     rows = [row for row in rows if row["run"] < runs]
     header = "| Metric | K | " + " | ".join(f"{method_label(m)} M={a}" for m in methods for a in agents) + " |"
     lines = [header, "|---|---|" + "---:|" * (len(methods) * len(agents))]
@@ -489,7 +511,14 @@ def table1(rows: list[dict[str, Any]], methods: list[str], nodes: list[int], age
 
 
 def table2(rows: list[dict[str, Any]], n_nodes: int, n_agents: int, runs: int, with_std: bool) -> str:
-    """The paper's Table II: the full model and its ablations at the default setting."""
+    """The paper's Table II: the full model and its ablations at the default setting.
+
+    :param rows: rows of ``runs.csv`` (:func:`read_results`)
+    :param n_nodes: K of the default setting
+    :param n_agents: M of the default setting
+    :param runs: runs per method (the first ``runs``)
+    :param with_std: cells show mean ± std instead of the mean
+    """
     rows = [row for row in rows if row["run"] < runs and row["n_nodes"] == n_nodes and row["n_agents"] == n_agents]
     in_rows = {row["method"] for row in rows}
     # the ablations in the paper's order, each followed by its variants
@@ -522,6 +551,13 @@ def comparison(
     Runs are paired by their index (every method met the same episodes), so the standard error of a difference is
     that of the per-run differences. The last column says whether the reference is better by more than two standard
     errors of the difference, by more than one, or not.
+
+    :param rows: rows of ``runs.csv`` (:func:`read_results`)
+    :param methods: the methods to show (those without runs at the setting are left out)
+    :param n_nodes: K of the setting
+    :param n_agents: M of the setting
+    :param reference: the method every other is compared against
+    :return: the markdown table, or "" when the reference or every other method has no runs there
     """
     rows = _select(rows, n_nodes=n_nodes, n_agents=n_agents)
     reference_runs = {row["run"]: row for row in _select(rows, method=reference)}
@@ -555,7 +591,14 @@ def comparison(
 
 
 def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agents: int, path: Path) -> None:
-    """Avg Unc over mission time at the default setting: mean and a std band per method."""
+    """Avg Unc over mission time at the default setting: mean and a std band per method.
+
+    :param rows: rows of ``runs.csv`` (:func:`read_results`)
+    :param methods: the methods to draw
+    :param n_nodes: K of the default setting
+    :param n_agents: M of the default setting
+    :param path: the PNG file to write (atomically)
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -587,7 +630,13 @@ def figure3(rows: list[dict[str, Any]], methods: list[str], n_nodes: int, n_agen
 
 
 def figure1(method: str, model_path: str | None, spec: RunSpec, path: Path) -> None:
-    """One episode of ``method``: trajectories over the uncertainty map at the end (the paper's Fig. 1, left)."""
+    """One episode of ``method``: trajectories over the uncertainty map at the end (the paper's Fig. 1, left).
+
+    :param method: the method to play
+    :param model_path: its model file (None for a heuristic)
+    :param spec: the episode (setting, seed, env keywords)
+    :param path: the PNG file to write (atomically)
+    """
     import torch
 
     from compass_sb3.envs import persistent_monitoring_v0
@@ -635,6 +684,12 @@ def check_folder_record(
     also share ``--env-kwargs``, ``--seed``, ``--distinct-destinations`` and each learned method's model file (by
     content). They are recorded on first use; a later command with others is refused instead of mixing them in one
     table. (A record from before ``--distinct-destinations`` holds runs without it.)
+
+    :param out: the output folder
+    :param env_kwargs: the env keywords of ``--env-kwargs``
+    :param seed: ``--seed``
+    :param models: model file of each learned method
+    :param distinct_destinations: ``--distinct-destinations``
     """
     path = out / FOLDER_RECORD
     new: dict[str, Any] = {"env_kwargs": env_kwargs, "seed": seed, "distinct_destinations": distinct_destinations}

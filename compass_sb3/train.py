@@ -103,7 +103,13 @@ def plain_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def build_vec_env(config: Hyperparameters, n_envs: int, seed: int | None, num_cpus: int = 0) -> VecEnv:
-    """The per-agent vector env of a config block: registered env, env_kwargs, env and vec-env wrappers."""
+    """The per-agent vector env of a config block: registered env, env_kwargs, env and vec-env wrappers.
+
+    :param config: the parsed config block
+    :param n_envs: env copies
+    :param seed: seed of the first reset (copy ``e`` gets ``seed + e``)
+    :param num_cpus: worker processes (0: all copies in this process)
+    """
     constructor = env_constructor(config.env_id, **config.env_kwargs)
 
     def env_fn():
@@ -119,7 +125,13 @@ def build_vec_env(config: Hyperparameters, n_envs: int, seed: int | None, num_cp
 
 
 def build_eval_env(config: Hyperparameters, seed: int) -> TeamRewardWrapper:
-    """One env copy (so ``num_envs`` = M), wrapped as the training env is, with the env's own fixed weights."""
+    """One env copy (so ``num_envs`` = M), wrapped as the training env is, with the paper's final weights.
+
+    ``eval/mean_reward`` is VecMonitor's episode return, the env's own reward below the wrapper.
+
+    :param config: the parsed config block
+    :param seed: seed of the first evaluation episode
+    """
     monitored = VecMonitor(build_vec_env(config, 1, seed))
     return TeamRewardWrapper(monitored, monitored.num_envs, PAPER_FINAL_REWARD_WEIGHTS)
 
@@ -189,7 +201,14 @@ class HParamsCallback(BaseCallback):
 def make_callbacks(
     args: argparse.Namespace, config: Hyperparameters, save_path: Path, num_envs: int, seed: int
 ) -> CallbackList:
-    """Checkpoints, evaluation (best model and belief image), HParams and the config's own callbacks."""
+    """Checkpoints, evaluation (best model and belief image), HParams and the config's own callbacks.
+
+    :param args: the flags of ``compass train``
+    :param config: the parsed config block
+    :param save_path: the experiment folder
+    :param num_envs: SB3 indices of the training env (copies x M), to turn agent-step frequencies into calls
+    :param seed: the run's seed (evaluation and the picture use fixed offsets from it)
+    """
     callbacks: list[BaseCallback] = [HParamsCallback({"env_id": config.env_id, **config.raw}), *config.callbacks]
     if args.save_freq > 0:
         callbacks.append(AtomicCheckpointCallback(args.save_freq, save_path, num_envs))

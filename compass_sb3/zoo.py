@@ -133,7 +133,13 @@ def parse_override(pairs: list[str] | None, flag: str) -> dict[str, Any]:
 def load_hyperparameters(
     path: str | Path, env_id: str, algo: str = "compass_ppo", overrides: dict[str, Any] | None = None
 ) -> Hyperparameters:
-    """The block of ``env_id`` in ``path``, updated by ``overrides`` (``-params``), validated and parsed."""
+    """The block of ``env_id`` in ``path``, updated by ``overrides`` (``-params``), validated and parsed.
+
+    :param path: a zoo-format YAML file
+    :param env_id: the env id whose block is read
+    :param algo: the algorithm's name (``--algo``)
+    :param overrides: keys that replace the block's
+    """
     blocks = read_blocks(path)
     if env_id not in blocks:
         raise ConfigError(f"{path}: no block for env id {env_id!r}; blocks: {sorted(blocks)}")
@@ -182,7 +188,13 @@ def _check_type(where: str, key: str, value: Any, parameter: inspect.Parameter) 
 
 
 def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], where: str) -> Hyperparameters:
-    """Validate a block and split it into what the zoo reads and what the algorithm takes."""
+    """Validate a block and split it into what the zoo reads and what the algorithm takes.
+
+    :param block: the block's keys and values
+    :param env_id: the env id it configures
+    :param algo: the algorithm class its other keys go to
+    :param where: ``file:block``, the prefix of every error message
+    """
     parameters = _algo_parameters(algo)
     owned = sorted(key for key in block if key in COMMAND_LINE_KEYS)
     if owned:

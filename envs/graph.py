@@ -81,6 +81,11 @@ def sample_knn_graph(
 
     Graphs that are disconnected, or whose maximum degree exceeds :func:`max_degree`, are resampled, at most
     ``max_tries`` times (then ``RuntimeError``).
+
+    :param rng: the random generator
+    :param n_nodes: K
+    :param k_neighbors: neighbours joined to each node
+    :param max_tries: graphs sampled at most
     """
     cap = max_degree(n_nodes, k_neighbors)
     for _ in range(max_tries):

@@ -88,6 +88,7 @@ class RandomPolicy(TeamPolicy):
     """
 
     def __init__(self, seed: int | None = None) -> None:
+        self.seed = seed
         self.rng = self._generator(seed)
 
     @staticmethod

@@ -141,6 +141,7 @@ class AtomicCheckpointCallback(CheckpointCallback):
 
     def __init__(self, save_freq_agent_steps: int, save_path: Path, num_envs: int) -> None:
         super().__init__(max(save_freq_agent_steps // num_envs, 1), str(save_path), name_prefix="rl_model")
+        self.save_freq_agent_steps = save_freq_agent_steps
 
 
 class AtomicEvalCallback(EvalCallback):
@@ -166,8 +167,10 @@ class BeliefImageCallback(BaseCallback):
 
     def __init__(self, env_id: str, env_kwargs: dict[str, Any], seed: int) -> None:
         super().__init__()
-        self.env_fn = env_constructor(env_id, **{**env_kwargs, "render_mode": "rgb_array"})
+        self.env_id = env_id
+        self.env_kwargs = env_kwargs
         self.seed = seed
+        self.env_fn = env_constructor(env_id, **{**env_kwargs, "render_mode": "rgb_array"})
 
     def _on_step(self) -> bool:
         model = cast(CompassPPO, self.model)  # train() attaches this callback to a CompassPPO only

@@ -44,7 +44,9 @@ class TargetRoutes:
     """
 
     def __init__(self, rng: np.random.Generator, n_targets: int, speed: float, duration: float) -> None:
+        self.n_targets = n_targets
         self.speed = speed
+        self.duration = duration
         length = speed * duration + 2 * ARC_STEP
         tables = [self._route_table(rng, length) for _ in range(n_targets)]
         n_samples = min(len(table) for table in tables)

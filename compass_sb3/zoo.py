@@ -337,6 +337,10 @@ def load_callables(spec: Any, where: str, key: str) -> list[Callable]:
     items = spec if isinstance(spec, list) else [spec]
     loaded: list[Callable] = []
     for item in items:
+        if isinstance(item, dict) and len(item) != 1:
+            raise ConfigError(
+                f"{where}: {key}: a mapping names one module.attribute (a list holds several), got {item!r}"
+            )
         path, kwargs = next(iter(item.items())) if isinstance(item, dict) else (item, {})
         if not isinstance(path, str) or "." not in path:
             raise ConfigError(f"{where}: {key} must name module.attribute, got {item!r}")

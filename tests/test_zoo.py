@@ -257,6 +257,7 @@ BAD_BLOCKS = {
     "call": (tiny_block(policy_kwargs="dict(act=nn.ReLU())"), r"policy_kwargs may hold only literals"),
     "not-python": (tiny_block(policy_kwargs="dict(d_model=="), r"policy_kwargs is not a dict\(\.\.\.\) expression"),
     "env_kwargs-list": (tiny_block(env_kwargs=[1, 2]), r"env_kwargs must be a mapping"),
+    "wrapper-two-keys": (tiny_block(env_wrapper={"a.b": {}, "c.d": {}}), r"env_wrapper: a mapping names one module"),
     "policy-typo": (tiny_block(policy="CompassPolcy"), r"policy must be one of \['CnnPolicy', 'CompassPolicy'"),
     "policy_kwargs-typo": (
         tiny_block(policy_kwargs="dict(d_modl=32)"),

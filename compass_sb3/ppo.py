@@ -65,6 +65,44 @@ class ExponentialSchedule:
         return f"ExponentialSchedule(initial={self.initial}, decay={self.decay})"
 
 
+# The keywords check_hyperparameters checks: SB3's own fail late (an assertion, a first rollout) or not at all.
+CHECKED_HYPERPARAMETERS = (
+    "learning_rate", "clip_range", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef", "vf_coef",
+    "max_grad_norm", "lr_decay", "curriculum", "curriculum_steps", "reward_weights", "reward_scale", "torch_threads",
+)  # fmt: skip
+
+
+def check_hyperparameters(values: dict[str, Any]) -> None:
+    """Raise ``ValueError`` naming the first of ``values`` (keywords of :class:`CompassPPO`) out of its range."""
+    for name in ("learning_rate", "clip_range"):
+        value = values[name]
+        require(name, value, callable(value) or (is_real(value) and value > 0), "a number > 0 or a schedule")
+    for name, smallest in (("n_steps", 1), ("batch_size", 2), ("n_epochs", 1)):
+        require(name, values[name], is_integer(values[name]) and values[name] >= smallest, f"an integer >= {smallest}")
+    for name in ("gamma", "gae_lambda"):
+        require(name, values[name], is_real(values[name]) and 0 <= values[name] <= 1, "a number in [0, 1]")
+    for name in ("ent_coef", "vf_coef"):
+        require(name, values[name], is_real(values[name]) and values[name] >= 0, "a number >= 0")
+    max_grad_norm = values["max_grad_norm"]
+    require("max_grad_norm", max_grad_norm, (is_real(max_grad_norm) or max_grad_norm == float("inf"))
+            and max_grad_norm > 0, "a number > 0 (inf: no clipping)")  # fmt: skip
+    lr_decay = values["lr_decay"]
+    require("lr_decay", lr_decay, is_real(lr_decay) and 0 < lr_decay <= 1, "a number in (0, 1]")
+    require("curriculum", values["curriculum"], isinstance(values["curriculum"], bool), "True or False")
+    curriculum_steps = values["curriculum_steps"]
+    require("curriculum_steps", curriculum_steps, is_integer(curriculum_steps) and curriculum_steps >= 1,
+            "an integer >= 1")  # fmt: skip
+    weights = values["reward_weights"]
+    require("reward_weights", weights,
+            isinstance(weights, (list, tuple)) and len(weights) == 3 and all(is_real(w) and w >= 0 for w in weights),
+            "three numbers >= 0")  # fmt: skip
+    reward_scale = values["reward_scale"]
+    require("reward_scale", reward_scale, is_real(reward_scale) and reward_scale > 0, "a number > 0")
+    threads = values["torch_threads"]
+    require("torch_threads", threads, threads is None or (is_integer(threads) and threads >= 1),
+            "None or an integer >= 1")  # fmt: skip
+
+
 class CompassPPO(PPO):
     """PPO with the COMPASS reward curriculum, team statistics and team-grouped minibatches.
 
@@ -117,32 +155,8 @@ class CompassPPO(PPO):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        # SB3's own keywords fail late (an assertion, or a first rollout) or not at all; check them here.
-        for name, value in (("learning_rate", learning_rate), ("clip_range", clip_range)):
-            require(name, value, callable(value) or (is_real(value) and value > 0), "a number > 0 or a schedule")
-        for name, value, smallest in (
-            ("n_steps", n_steps, 1),
-            ("batch_size", batch_size, 2),
-            ("n_epochs", n_epochs, 1),
-        ):
-            require(name, value, is_integer(value) and value >= smallest, f"an integer >= {smallest}")
-        for name, value in (("gamma", gamma), ("gae_lambda", gae_lambda)):
-            require(name, value, is_real(value) and 0 <= value <= 1, "a number in [0, 1]")
-        for name, value in (("ent_coef", ent_coef), ("vf_coef", vf_coef)):
-            require(name, value, is_real(value) and value >= 0, "a number >= 0")
-        require("max_grad_norm", max_grad_norm, is_real(max_grad_norm) and max_grad_norm > 0, "a number > 0")
-        require("lr_decay", lr_decay, is_real(lr_decay) and 0 < lr_decay <= 1, "a number in (0, 1]")
-        require("curriculum", curriculum, isinstance(curriculum, bool), "True or False")
-        require("curriculum_steps", curriculum_steps, is_integer(curriculum_steps) and curriculum_steps >= 1,
-                "an integer >= 1")  # fmt: skip
-        require("reward_weights", reward_weights,
-                isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
-                and all(is_real(w) and w >= 0 for w in reward_weights),
-                "three numbers >= 0")  # fmt: skip
-        require("reward_scale", reward_scale, is_real(reward_scale) and reward_scale > 0, "a number > 0")
-        require("torch_threads", torch_threads,
-                torch_threads is None or (is_integer(torch_threads) and torch_threads >= 1),
-                "None or an integer >= 1")  # fmt: skip
+        given = locals()
+        check_hyperparameters({name: given[name] for name in CHECKED_HYPERPARAMETERS})
         self.lr_decay = lr_decay
         self.curriculum = curriculum
         self.curriculum_steps = curriculum_steps
@@ -178,7 +192,8 @@ class CompassPPO(PPO):
         self.team_episodes: deque[dict[str, float]] = deque(maxlen=STATS_WINDOW)
 
     def _setup_model(self) -> None:
-        # Here rather than in __init__, so that a loaded model checks and applies its own saved (or overridden) setting.
+        # Here too, not only in __init__: ``load`` sets the saved values and its overrides after construction.
+        check_hyperparameters({name: getattr(self, name) for name in CHECKED_HYPERPARAMETERS})
         if self.batch_size % self.team_size:
             raise ValueError(f"batch_size ({self.batch_size}) must be a multiple of M = {self.team_size}")
         if self.torch_threads is not None:

@@ -214,7 +214,7 @@ def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], wher
     n_timesteps = block["n_timesteps"]
     if not is_real(n_timesteps) or n_timesteps < 1:
         raise ConfigError(f"{where}: n_timesteps must be a number >= 1, got {n_timesteps!r}")
-    if block["policy"] not in algo.policy_aliases:
+    if not isinstance(block["policy"], str) or block["policy"] not in algo.policy_aliases:
         raise ConfigError(f"{where}: policy must be one of {sorted(algo.policy_aliases)}, got {block['policy']!r}")
     if block.get("normalize", False):
         raise ConfigError(f"{where}: normalize is not supported (the observation holds indices and masks)")

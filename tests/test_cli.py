@@ -374,7 +374,9 @@ def test_enjoy_plays_in_the_env_of_the_experiment(two_experiments):
     logs, config = str(two_experiments / "logs"), experiment(two_experiments, 1) / TINY / "config.yml"
     saved = yaml.safe_load(config.read_text())
     assert saved["env_kwargs"]["target_speed"] == 0.5  # the run's --env-kwargs were saved
-    config.write_text(yaml.safe_dump({**saved, "env_kwargs": {**saved["env_kwargs"], "budget": 3}}))
+    # budget: played as saved; track_metrics and render_target (which enjoy sets itself) do not clash with it
+    picture = {"track_metrics": False, "render_target": 1}
+    config.write_text(yaml.safe_dump({**saved, "env_kwargs": {**saved["env_kwargs"], "budget": 3, **picture}}))
     for flags, frames in (([], 3 + 1), (["--env-kwargs", "budget:4"], 4 + 1)):  # the command line overrides it
         out = two_experiments / f"videos_{frames}"
         enjoy_main(["--env", TINY, "-f", logs, "--exp-id", "1", "-o", str(out), *flags])

@@ -95,6 +95,7 @@ def test_defaults_follow_the_paper_and_run_on_one_cpu_thread():
         (dict(clip_range="0.2"), "clip_range must be a number > 0 or a schedule"),
         (dict(ent_coef=-0.01), "ent_coef must be a number >= 0"),
         (dict(max_grad_norm=0), "max_grad_norm must be a number > 0"),
+        (dict(max_grad_norm=float("nan")), "max_grad_norm must be a number > 0"),
     ],
 )
 def test_bad_hyperparameters_fail_at_construction(kwargs, match):
@@ -102,11 +103,14 @@ def test_bad_hyperparameters_fail_at_construction(kwargs, match):
         tiny_model(make_vec_env(1, SMALL, seed=0), **kwargs)
 
 
-def test_a_batch_size_given_on_load_is_checked_against_the_team(tmp_path):
+def test_values_given_on_load_are_checked_too(tmp_path):
     env = make_vec_env(1, SMALL, seed=0)
     tiny_model(env).save(tmp_path / "model.zip")
     with pytest.raises(ValueError, match=f"batch_size \\(5\\) must be a multiple of M = {SMALL['n_agents']}"):
         CompassPPO.load(tmp_path / "model.zip", env=env, batch_size=5)
+    with pytest.raises(ValueError, match="gamma must be a number in \\[0, 1\\], got 1.5"):  # the other checks too
+        CompassPPO.load(tmp_path / "model.zip", env=env, gamma=1.5)
+    assert CompassPPO.load(tmp_path / "model.zip", max_grad_norm=float("inf")).max_grad_norm == float("inf")
 
 
 @pytest.mark.parametrize(

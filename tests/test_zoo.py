@@ -259,6 +259,7 @@ BAD_BLOCKS = {
     "env_kwargs-list": (tiny_block(env_kwargs=[1, 2]), r"env_kwargs must be a mapping"),
     "wrapper-two-keys": (tiny_block(env_wrapper={"a.b": {}, "c.d": {}}), r"env_wrapper: a mapping names one module"),
     "policy-typo": (tiny_block(policy="CompassPolcy"), r"policy must be one of \['CnnPolicy', 'CompassPolicy'"),
+    "policy-list": (tiny_block(policy=["CompassPolicy"]), r"policy must be one of .*, got \['CompassPolicy'\]"),
     "policy_kwargs-typo": (
         tiny_block(policy_kwargs="dict(d_modl=32)"),
         r"policy_kwargs: \['d_modl'\] are not keywords of CompassPolicy",

@@ -26,7 +26,7 @@ Three sections, every process held to one BLAS/OpenMP/torch thread:
    advantages, episode_starts).
 
 The 1-minute load average is printed before and after, to show whether the machine was busy. The default run takes
-about two to three minutes on 2 cores.
+about a minute on 2 cores (63 s on 2026-12-17, nothing else running).
 
 Run from the repository root::
 

@@ -79,8 +79,8 @@ def run(args: argparse.Namespace) -> list[dict[str, float]]:
         raise ConfigError(f"--env-kwargs: {reserved} are set by compass enjoy (the picture: --render-target)")
     model_path = find_model(args)
     # the saved keywords, then the command line's, then the picture's (a run may have saved track_metrics, say)
-    env_kwargs = {**experiment_env_kwargs(model_path, args.env), **env_kwargs, **ENJOY_ENV_KWARGS}
-    env_kwargs["render_target"] = args.render_target
+    saved = experiment_env_kwargs(model_path, args.env)
+    env_kwargs = {**saved, **env_kwargs, **ENJOY_ENV_KWARGS, "render_target": args.render_target}
     model = algorithm(args.algo).load(model_path, device="cpu")
     output = args.output_folder or model_path.parent / "videos"
     env_fn = env_constructor(args.env, **env_kwargs)

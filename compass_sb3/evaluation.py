@@ -584,9 +584,8 @@ def comparison(
             se = standard_error(delta)
             margin = delta.mean() if lower_is_better else -delta.mean()
             verdict = "yes, > 2 SE" if margin > 2 * se else "yes, > 1 SE" if margin > se else "no"
-            lines.append(
-                f"| {label} | {method_label(method)} | {len(values)} | {cell} | {mean_se(delta, True)} | {verdict} |"
-            )
+            difference = mean_se(delta, signed=True)
+            lines.append(f"| {label} | {method_label(method)} | {len(values)} | {cell} | {difference} | {verdict} |")
     return "\n".join(lines) + "\n"
 
 

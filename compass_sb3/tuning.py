@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -94,9 +95,7 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
     from compass_sb3.train import EVAL_SEED_OFFSET, build_eval_env, build_vec_env, next_experiment_folder, write_yaml
 
     algo = algorithm(args.algo)
-    d_model_choices(config.algo_kwargs.get("policy_kwargs", {}))  # before any folder or env exists
-    save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
-    save_path.mkdir(parents=True, exist_ok=True)
+    d_model_choices(config.algo_kwargs.get("policy_kwargs", {}))  # before any env exists
     sampler = {"random": optuna.samplers.RandomSampler, "tpe": optuna.samplers.TPESampler}[args.sampler](seed=seed)
     pruner = {
         "halving": optuna.pruners.SuccessiveHalvingPruner(),
@@ -135,11 +134,23 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
         sampler=sampler, pruner=pruner, direction="maximize", storage=args.storage, study_name=args.study_name,
         load_if_exists=args.storage is not None,
     )  # fmt: skip
-    study.optimize(objective, n_trials=args.n_trials, n_jobs=args.n_jobs)
-    write_trials_csv(save_path / "trials.csv", study.trials)
+    save_path: Path | None = None
+    try:
+        study.optimize(objective, n_trials=args.n_trials, n_jobs=args.n_jobs)
+    except KeyboardInterrupt:  # as the zoo: stop the study and report the trials finished so far
+        print("Interrupted: reporting the trials finished so far", file=sys.stderr)
+    finally:
+        # The folder appears once a trial has finished: a block refused in trial 0 (a value out of range, a bad
+        # env keyword) leaves none, and a study that fails later keeps the trials it finished.
+        finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+        if any(trial.state in finished for trial in study.trials):
+            save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
+            save_path.mkdir(parents=True, exist_ok=True)
+            write_trials_csv(save_path / "trials.csv", study.trials)
     completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
-    if not completed:
-        raise RuntimeError(f"no trial of {len(study.trials)} completed; see {save_path / 'trials.csv'}")
+    if save_path is None or not completed:
+        listed = f"; see {save_path / 'trials.csv'}" if save_path is not None else ""
+        raise RuntimeError(f"no trial of {len(study.trials)} completed{listed}")
     best = study.best_trial
     block = {"n_timesteps": config.raw["n_timesteps"], **best.user_attrs["block"]}
     write_yaml(save_path / "best_hyperparameters.yml", {config.env_id: block})

@@ -269,6 +269,31 @@ def test_optimizing_a_block_whose_heads_fit_no_d_model_fails_before_any_output(t
     assert not (tmp_path / "logs").exists()
 
 
+def test_optimizing_a_block_with_a_value_out_of_range_fails_in_trial_0_before_any_output(tmp_path):
+    argv = train_args(tmp_path, "-optimize", "--n-trials", "2", "-params", "gamma:1.5")
+    message = system_exit_message(argv)
+    assert message.startswith("compass train: error: gamma") and "[0, 1]" in message
+    assert not (tmp_path / "logs").exists()
+
+
+def test_an_interrupted_study_reports_the_trials_it_finished(tmp_path, monkeypatch):
+    learn = CompassPPO.learn
+    calls = []
+
+    def learn_then_interrupt(model, *args, **kwargs):  # Ctrl-C during the second trial
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return learn(model, *args, **kwargs)
+
+    monkeypatch.setattr(CompassPPO, "learn", learn_then_interrupt)
+    train_main(train_args(tmp_path, "-optimize", "--n-trials", "3", "--eval-episodes", "1", "--n-evaluations", "1"))
+    folder = experiment(tmp_path)
+    with (folder / "trials.csv").open() as stream:
+        assert [row["state"] for row in csv.DictReader(stream)] == ["COMPLETE", "FAIL"]
+    assert list(yaml.safe_load((folder / "best_hyperparameters.yml").read_text())) == [TINY]
+
+
 # ----------------------------------------------------------------------------------------- train: bad flags
 def test_unknown_algo_is_named(tmp_path):
     message = system_exit_message(train_args(tmp_path) + ["--algo", "a2c"])

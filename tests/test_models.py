@@ -25,10 +25,21 @@ TRAINED_MODELS = {
     "no_spatial_attention_seed11_k200_m3.zip": "no_spatial_attention",
     "no_temporal_attention_k200_m3.zip": "no_temporal_attention",
     "no_presence_distance_k200_m3.zip": "no_presence_distance",
+    "compass_positions_k200_m3.zip": "compass",
+    "no_presence_distance_positions_k200_m3.zip": "no_presence_distance",
 }
+# Kept for a finding, not trained to the end (its card says so).
+UNFINISHED_MODELS = ("compass_node_info_gain_336k.zip",)
 # The model card's training length (models/README.md) and the size bound of the issue that asked for it.
 TRAINED_AGENT_STEPS = 1_000_000
 MAX_MODEL_BYTES = 10 * 2**20
+
+
+def test_every_model_file_is_listed_and_has_a_model_card():
+    cards = (MODELS / "README.md").read_text()
+    assert sorted(p.name for p in MODELS.glob("*.zip")) == sorted([*TRAINED_MODELS, *UNFINISHED_MODELS])
+    for name in TRAINED_MODELS:
+        assert f"| `{name}` |" in cards and f"## {name} (model card)" in cards, name
 
 
 @pytest.mark.parametrize("name, method", TRAINED_MODELS.items())

@@ -30,6 +30,7 @@ from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
 from compass_sb3.ppo import CompassPPO
 from compass_sb3.registration import env_constructor
+from compass_sb3.tuning import NoTrialCompletedError, optimize
 from compass_sb3.validation import positive_int
 from compass_sb3.vec_env import make_vec_env
 from compass_sb3.zoo import ConfigError, Hyperparameters, algorithm, load_hyperparameters, parse_override
@@ -242,8 +243,6 @@ def run(args: argparse.Namespace) -> Path:
     n_timesteps = args.n_timesteps if args.n_timesteps > 0 else config.n_timesteps
     seed = args.seed if args.seed >= 0 else int(np.random.default_rng().integers(2**31 - 1))
     if args.optimize_hyperparameters:
-        from compass_sb3.tuning import optimize
-
         return optimize(args, config, n_timesteps, seed)
 
     if args.trained_agent is not None and not args.trained_agent.is_file():
@@ -286,7 +285,8 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         run(args)
-    except ValueError as error:  # ConfigError, and the bad values the env, policy or algorithm refuse
+    # ConfigError, the bad values the env, policy or algorithm refuse, and an -optimize study with no result
+    except (ValueError, NoTrialCompletedError) as error:
         raise SystemExit(f"compass train: error: {error}") from None
 
 

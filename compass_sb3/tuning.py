@@ -29,6 +29,10 @@ MEDIAN_PRUNER_STARTUP_TRIALS = 2
 MEDIAN_PRUNER_WARMUP_EVALUATIONS = 1
 
 
+class NoTrialCompletedError(RuntimeError):
+    """A study in which every trial was pruned or failed: there is no block to write."""
+
+
 def d_model_choices(policy_kwargs: dict[str, Any]) -> list[int]:
     """The ``d_model`` values of :data:`D_MODEL_CHOICES` that the block's ``n_heads`` divides; none is an error."""
     n_heads = policy_kwargs.get("n_heads", DEFAULT_N_HEADS)
@@ -150,7 +154,7 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
     completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if save_path is None or not completed:
         listed = f"; see {save_path / 'trials.csv'}" if save_path is not None else ""
-        raise RuntimeError(f"no trial of {len(study.trials)} completed{listed}")
+        raise NoTrialCompletedError(f"-optimize: no trial of {len(study.trials)} completed{listed}")
     best = study.best_trial
     block = {"n_timesteps": config.raw["n_timesteps"], **best.user_attrs["block"]}
     write_yaml(save_path / "best_hyperparameters.yml", {config.env_id: block})

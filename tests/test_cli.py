@@ -294,6 +294,19 @@ def test_an_interrupted_study_reports_the_trials_it_finished(tmp_path, monkeypat
     assert list(yaml.safe_load((folder / "best_hyperparameters.yml").read_text())) == [TINY]
 
 
+def test_a_study_whose_every_trial_diverged_ends_with_one_line_naming_its_trials(tmp_path, monkeypatch):
+    def diverge(model, *args, **kwargs):  # a diverged trial is pruned, as the zoo does
+        raise FloatingPointError("nan in the loss")
+
+    monkeypatch.setattr(CompassPPO, "learn", diverge)
+    message = system_exit_message(train_args(tmp_path, "-optimize", "--n-trials", "2", "--n-evaluations", "1"))
+    csv_path = experiment(tmp_path) / "trials.csv"
+    assert message == f"compass train: error: -optimize: no trial of 2 completed; see {csv_path}"
+    with csv_path.open() as stream:
+        assert [row["state"] for row in csv.DictReader(stream)] == ["PRUNED", "PRUNED"]
+    assert not (csv_path.parent / "best_hyperparameters.yml").exists()
+
+
 # ----------------------------------------------------------------------------------------- train: bad flags
 def test_unknown_algo_is_named(tmp_path):
     message = system_exit_message(train_args(tmp_path) + ["--algo", "a2c"])

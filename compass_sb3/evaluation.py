@@ -461,8 +461,9 @@ def standard_error(values: np.ndarray) -> float:
 
 
 def mean_se(values: np.ndarray, signed: bool = False) -> str:
-    """``mean ± SE`` to three decimals; ``signed`` writes the sign of a positive mean too (for differences)."""
-    return f"{np.mean(values):{'+' if signed else ''}.3f} ± {standard_error(values):.3f}"
+    """``mean ± SE`` to three decimals, the mean alone for one run; ``signed`` writes the sign of a positive mean."""
+    mean = f"{np.mean(values):{'+' if signed else ''}.3f}"
+    return f"{mean} ± {standard_error(values):.3f}" if len(values) > 1 else mean
 
 
 def _select(rows, **where) -> list[dict[str, Any]]:
@@ -583,7 +584,10 @@ def comparison(
             )
             se = standard_error(delta)
             margin = delta.mean() if lower_is_better else -delta.mean()
-            verdict = "yes, > 2 SE" if margin > 2 * se else "yes, > 1 SE" if margin > se else "no"
+            if np.isnan(se):
+                verdict = "one run: no SE"
+            else:
+                verdict = "yes, > 2 SE" if margin > 2 * se else "yes, > 1 SE" if margin > se else "no"
             difference = mean_se(delta, signed=True)
             lines.append(f"| {label} | {method_label(method)} | {len(values)} | {cell} | {difference} | {verdict} |")
     return "\n".join(lines) + "\n"

@@ -435,6 +435,7 @@ def test_mean_se_is_the_mean_and_scipys_standard_error():
     assert ev.mean_se(np.array([0.25, 0.75]), signed=True) == "+0.500 ± 0.250"
     assert ev.mean_se(np.array([-0.25, -0.75]), signed=True) == "-0.500 ± 0.250"
     assert np.isnan(ev.standard_error(np.array([0.4])))  # one run has no spread to measure
+    assert ev.mean_se(np.array([0.4])) == "0.400"
 
 
 def test_comparison_pairs_the_runs_and_grades_the_differences():
@@ -474,6 +475,12 @@ def test_comparison_pairs_the_runs_and_grades_the_differences():
     expected = f"{differences.mean():+.3f} ± {differences.std(ddof=1) / np.sqrt(20):.3f}"
     assert table[("Avg Unc", "COMPASS")][2:] == [expected, "yes, > 2 SE"]  # Coverage's shift is -0.05: it is better
     assert table[("Avg Unc", "Auction")][3] == table[("Min Visits", "Auction")][3] == "yes, > 2 SE"
+    # One run has no standard error: the cells show the means alone and the verdict says why there is none.
+    first = [r for r in rows if r["run"] == 0 and r["n_nodes"] == 200]
+    text = ev.comparison(first, ["compass", "auction"], 200, 3)
+    table = {(cells_of(line)[0], cells_of(line)[1]): cells_of(line)[2:] for line in text.splitlines() if "|" in line}
+    auction = next(r["avg_unc"] for r in first if r["method"] == "auction")
+    assert table[("Avg Unc", "Auction")] == ["1", f"{auction:.3f}", f"{auction - base[0]:+.3f}", "one run: no SE"]
 
 
 # --------------------------------------------------------------------------------------------- figures

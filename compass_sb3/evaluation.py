@@ -14,7 +14,7 @@ A learned method can run with more than one model file, as variants ``METHOD:TAG
 compass:seed11=b.zip --methods compass compass:seed11``). Outputs, all in ``--out``: ``runs.csv``, ``table1.md``
 (the paper's Table I layout), ``table2.md`` (ablations), ``comparison.md`` (COMPASS, or the method of
 ``--reference``, against each method at the default setting: means, standard errors and paired differences),
-``fig3_uncertainty.png`` (Avg Unc over mission time), ``fig1_episode.png`` (one episode).
+``fig3_uncertainty.png`` (Avg Unc over mission time), ``fig1_episode.png`` (one episode), ``evaluation.json``.
 """
 
 from __future__ import annotations
@@ -804,7 +804,8 @@ def main(argv: list[str] | None = None) -> None:
     failures = run_all(plan_runs(args, methods), models, args.out, args.workers, not args.no_progress)
     write_reports(args, methods, models)
     print(
-        f"results in {args.out}/: runs.csv, table1.md, table2.md, comparison.md, fig3_uncertainty.png, fig1_episode.png"
+        f"results in {args.out}/: runs.csv, table1.md, table2.md, comparison.md, fig3_uncertainty.png, "
+        "fig1_episode.png, evaluation.json"
     )
     if failures:
         raise SystemExit(f"compass eval: {failures} run(s) failed; see {args.out / 'errors.csv'} (rerun to retry)")

@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="override config keys (values as YAML)")  # fmt: skip
     parser.add_argument("-f", "--log-folder", type=Path, default=Path("logs"), help="log folder")
     parser.add_argument("-i", "--trained-agent", type=Path, default=None, help="model .zip to continue training")
-    parser.add_argument("--num-cpus", type=int, default=0, help="env worker processes (0: in this process)")
+    parser.add_argument("--num-cpus", type=int, default=0, help="env worker processes (0 or 1: in this process)")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     parser.add_argument("--verbose", type=int, default=1, help="verbosity (0, 1, 2)")
     parser.add_argument("-optimize", "--optimize-hyperparameters", action="store_true",
@@ -109,7 +109,7 @@ def build_vec_env(config: Hyperparameters, n_envs: int, seed: int | None, num_cp
     :param config: the parsed config block
     :param n_envs: env copies
     :param seed: seed of the first reset (copy ``e`` gets ``seed + e``)
-    :param num_cpus: worker processes (0: all copies in this process)
+    :param num_cpus: worker processes (0 or 1: all copies in this process)
     """
     constructor = env_constructor(config.env_id, **config.env_kwargs)
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.resources
+import os
 import sys
 from pathlib import Path
 from typing import Any, cast
@@ -24,6 +25,7 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import HParam, Image
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+from threadpoolctl import threadpool_limits
 
 from compass_sb3.curriculum import TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
@@ -38,6 +40,8 @@ from compass_sb3.zoo import ConfigError, Hyperparameters, algorithm, load_hyperp
 # Evaluation episodes and the belief picture use seeds this far from the training seed (whose copies use seed + e).
 EVAL_SEED_OFFSET = 10_000
 IMAGE_SEED_OFFSET = 20_000
+# Variables that set BLAS threads; when the user sets one, compass train leaves the BLAS threads to it.
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 # The packaged copy of zoo_configs/compass.yml (envs/, policies/ and zoo_configs/ install inside compass_sb3).
 DEFAULT_CONFIG = Path(str(importlib.resources.files("compass_sb3.zoo_configs") / "compass.yml"))
 
@@ -233,6 +237,16 @@ def make_callbacks(
     return CallbackList(callbacks)
 
 
+def limit_blas_threads() -> None:
+    """One BLAS thread in this process (where the env copies compute their GPs), unless a BLAS thread variable is set.
+
+    Measured with ``OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1`` (docs/benchmarks.md): two runs side by side on 2 cores
+    made 60-65 agent-steps/s each against 41-43 with numpy's default threads, and a run alone lost nothing.
+    """
+    if not any(name in os.environ for name in BLAS_THREAD_VARIABLES):
+        threadpool_limits(1, user_api="blas")
+
+
 def run(args: argparse.Namespace) -> Path:
     """Train as the flags say; returns the experiment folder."""
     algo = algorithm(args.algo)
@@ -283,6 +297,7 @@ def run(args: argparse.Namespace) -> Path:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    limit_blas_threads()
     try:
         run(args)
     # ConfigError, the bad values the env, policy or algorithm refuse, and an -optimize study with no result

@@ -27,7 +27,7 @@ from compass_sb3.enjoy import build_parser as enjoy_parser
 from compass_sb3.enjoy import find_model
 from compass_sb3.enjoy import main as enjoy_main
 from compass_sb3.registration import env_constructor
-from compass_sb3.train import AtomicEvalCallback
+from compass_sb3.train import BLAS_THREAD_VARIABLES, AtomicEvalCallback
 from compass_sb3.train import main as train_main
 from compass_sb3.zoo import ConfigError, load_hyperparameters, parse_block
 
@@ -305,6 +305,25 @@ def test_a_study_whose_every_trial_diverged_ends_with_one_line_naming_its_trials
     with csv_path.open() as stream:
         assert [row["state"] for row in csv.DictReader(stream)] == ["PRUNED", "PRUNED"]
     assert not (csv_path.parent / "best_hyperparameters.yml").exists()
+
+
+def test_compass_train_runs_one_blas_thread_unless_a_thread_variable_is_set(tmp_path, monkeypatch):
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads() -> set[int]:
+        return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+    for name in BLAS_THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    with threadpool_limits(2, user_api="blas"):  # restored on exit: the limit is the process's
+        if blas_threads() != {2}:
+            pytest.skip("this BLAS cannot run two threads here")
+        train_main(train_args(tmp_path))
+        assert blas_threads() == {1}
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    with threadpool_limits(2, user_api="blas"):
+        train_main(train_args(tmp_path / "with_variable"))
+        assert blas_threads() == {2}  # the user's choice stands
 
 
 # ----------------------------------------------------------------------------------------- train: bad flags

@@ -14,6 +14,7 @@ agents is M agent steps. ``--eval-episodes`` counts team episodes.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import importlib.resources
 import os
 import sys
@@ -42,6 +43,10 @@ EVAL_SEED_OFFSET = 10_000
 IMAGE_SEED_OFFSET = 20_000
 # Variables that set BLAS threads; when the user sets one, compass train leaves the BLAS threads to it.
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+# glibc's mallopt parameters (malloc.h) and the free heap memory kept before it is returned to the kernel: more than
+# one update's activations (tens of MB each at the default setting).
+M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+KEPT_FREE_HEAP_BYTES = 256 * 2**20
 # The packaged copy of zoo_configs/compass.yml (envs/, policies/ and zoo_configs/ install inside compass_sb3).
 DEFAULT_CONFIG = Path(str(importlib.resources.files("compass_sb3.zoo_configs") / "compass.yml"))
 
@@ -247,6 +252,26 @@ def limit_blas_threads() -> None:
         threadpool_limits(1, user_api="blas")
 
 
+def keep_freed_memory() -> None:
+    """Serve large allocations from glibc's heap and keep freed memory there, unless a glibc malloc variable is set.
+
+    By default glibc maps each allocation over its mmap threshold (at most 32 MB) afresh and unmaps it when freed, so
+    every minibatch of the update faults its activations' pages in again. Measured alone on 2 cores
+    (docs/benchmarks.md): one 4 800-step iteration of positions-only training took 88 s with 6.7M page faults and 19 s
+    of kernel time, and 70 s with 0.4-0.7M and 3 s this way (``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=268435456``),
+    for 0.3-0.4 GB more resident memory.
+
+    Process-wide and not undone; a no-op outside Linux.
+    """
+    user_set = any(name.startswith("MALLOC_") or name == "GLIBC_TUNABLES" for name in os.environ)
+    if user_set or not sys.platform.startswith("linux"):
+        return
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is not None:
+        mallopt(M_MMAP_MAX, 0)
+        mallopt(M_TRIM_THRESHOLD, KEPT_FREE_HEAP_BYTES)
+
+
 def run(args: argparse.Namespace) -> Path:
     """Train as the flags say; returns the experiment folder."""
     algo = algorithm(args.algo)
@@ -298,6 +323,7 @@ def run(args: argparse.Namespace) -> Path:
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     limit_blas_threads()
+    keep_freed_memory()
     try:
         run(args)
     # ConfigError, the bad values the env, policy or algorithm refuse, and an -optimize study with no result

@@ -326,6 +326,37 @@ def test_compass_train_runs_one_blas_thread_unless_a_thread_variable_is_set(tmp_
         assert blas_threads() == {2}  # the user's choice stands
 
 
+# Counts the page faults of five 64 MiB tensors made after one, after an optional `compass train` run.
+FAULTS_AFTER_TRAIN = """
+import resource, sys
+import torch
+from compass_sb3.train import main
+if len(sys.argv) > 1:
+    main(sys.argv[1:])
+torch.ones(2**24)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    torch.ones(2**24)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_compass_train_keeps_freed_memory_unless_a_malloc_variable_is_set(tmp_path):
+    clean_env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
+
+    def page_faults(*args: str, **env: str) -> int:
+        command = [sys.executable, "-c", FAULTS_AFTER_TRAIN, *args]
+        result = subprocess.run(command, env={**clean_env, **env}, capture_output=True, text=True, check=True)
+        return int(result.stdout.split()[-1])
+
+    bare = page_faults()
+    after_train = page_faults(*train_args(tmp_path / "tuned"))
+    after_train_with_variable = page_faults(*train_args(tmp_path / "with_variable"), MALLOC_ARENA_MAX="4")
+    assert after_train * 3 <= bare  # freed tensors are reused instead of mapped afresh
+    assert after_train_with_variable * 3 > bare  # the user's malloc settings stand
+
+
 # ----------------------------------------------------------------------------------------- train: bad flags
 def test_unknown_algo_is_named(tmp_path):
     message = system_exit_message(train_args(tmp_path) + ["--algo", "a2c"])

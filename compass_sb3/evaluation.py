@@ -37,6 +37,7 @@ import numpy as np
 
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
 from compass_sb3.files import atomic_path, write_text_atomic
+from compass_sb3.process import limit_blas_threads
 from compass_sb3.validation import positive_int
 from compass_sb3.zoo import parse_override
 
@@ -415,6 +416,16 @@ def plan_runs(args: argparse.Namespace, methods: list[str]) -> list[RunSpec]:
     return specs
 
 
+def worker_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
+    """Processes that run the episodes; they share the cores, so each runs one BLAS thread (compass_sb3/process.py).
+
+    Two workers on 2 cores, under the same load (2026-12-18, docs/benchmarks.md), played 24 Auction and Random runs
+    (and wrote the reports) in 33-35 s with numpy's default BLAS threads and in 18-23 s with one.
+    """
+    context = multiprocessing.get_context("forkserver")
+    return concurrent.futures.ProcessPoolExecutor(workers, context, initializer=limit_blas_threads)
+
+
 def run_all(specs: list[RunSpec], models: dict[str, str], out: Path, workers: int, progress: bool) -> int:
     """Run what ``runs.csv`` lacks; returns how many runs failed (written to ``errors.csv``).
 
@@ -428,8 +439,7 @@ def run_all(specs: list[RunSpec], models: dict[str, str], out: Path, workers: in
     todo = [spec for spec in specs if spec.key() not in done]
     print(f"{len(specs) - len(todo)} of {len(specs)} runs already in {out / 'runs.csv'}; running {len(todo)}")
     failures = 0
-    context = multiprocessing.get_context("forkserver")
-    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    with worker_pool(workers) as pool:
         futures = {pool.submit(evaluate_run, spec, models.get(spec.method)): spec for spec in todo}
         finished = concurrent.futures.as_completed(futures)
         if progress:

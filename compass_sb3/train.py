@@ -14,9 +14,7 @@ agents is M agent steps. ``--eval-episodes`` counts team episodes.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import importlib.resources
-import os
 import sys
 from pathlib import Path
 from typing import Any, cast
@@ -26,12 +24,12 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import HParam, Image
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
-from threadpoolctl import threadpool_limits
 
 from compass_sb3.curriculum import TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
 from compass_sb3.ppo import CompassPPO
+from compass_sb3.process import keep_freed_memory, limit_blas_threads
 from compass_sb3.registration import env_constructor
 from compass_sb3.tuning import NoTrialCompletedError, optimize
 from compass_sb3.validation import positive_int
@@ -41,12 +39,6 @@ from compass_sb3.zoo import ConfigError, Hyperparameters, algorithm, load_hyperp
 # Evaluation episodes and the belief picture use seeds this far from the training seed (whose copies use seed + e).
 EVAL_SEED_OFFSET = 10_000
 IMAGE_SEED_OFFSET = 20_000
-# Variables that set BLAS threads; when the user sets one, compass train leaves the BLAS threads to it.
-BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-# glibc's mallopt parameters (malloc.h) and the free heap memory kept before it is returned to the kernel: more than
-# one update's activations (tens of MB each at the default setting).
-M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
-KEPT_FREE_HEAP_BYTES = 256 * 2**20
 # The packaged copy of zoo_configs/compass.yml (envs/, policies/ and zoo_configs/ install inside compass_sb3).
 DEFAULT_CONFIG = Path(str(importlib.resources.files("compass_sb3.zoo_configs") / "compass.yml"))
 
@@ -240,36 +232,6 @@ def make_callbacks(
             )
         )
     return CallbackList(callbacks)
-
-
-def limit_blas_threads() -> None:
-    """One BLAS thread in this process (where the env copies compute their GPs), unless a BLAS thread variable is set.
-
-    Measured with ``OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1`` (docs/benchmarks.md): two runs side by side on 2 cores
-    made 60-65 agent-steps/s each against 41-43 with numpy's default threads, and a run alone lost nothing.
-    """
-    if not any(name in os.environ for name in BLAS_THREAD_VARIABLES):
-        threadpool_limits(1, user_api="blas")
-
-
-def keep_freed_memory() -> None:
-    """Serve large allocations from glibc's heap and keep freed memory there, unless a glibc malloc variable is set.
-
-    By default glibc maps each allocation over its mmap threshold (at most 32 MB) afresh and unmaps it when freed, so
-    every minibatch of the update faults its activations' pages in again. Measured alone on 2 cores
-    (docs/benchmarks.md): one 4 800-step iteration of positions-only training took 88 s with 6.7M page faults and 19 s
-    of kernel time, and 70 s with 0.4-0.7M and 3 s this way (``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=268435456``),
-    for 0.3-0.4 GB more resident memory.
-
-    Process-wide and not undone; a no-op outside Linux.
-    """
-    user_set = any(name.startswith("MALLOC_") or name == "GLIBC_TUNABLES" for name in os.environ)
-    if user_set or not sys.platform.startswith("linux"):
-        return
-    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
-    if mallopt is not None:
-        mallopt(M_MMAP_MAX, 0)
-        mallopt(M_TRIM_THRESHOLD, KEPT_FREE_HEAP_BYTES)
 
 
 def run(args: argparse.Namespace) -> Path:

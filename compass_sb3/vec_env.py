@@ -35,6 +35,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from supersuit.vector import ConcatVecEnv, MarkovVectorEnv, ProcConcatVec
 
 from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.process import limit_blas_threads
 from compass_sb3.validation import is_integer, require
 
 ParallelEnvFactory = Callable[[], ParallelEnv]
@@ -96,10 +97,7 @@ class _CopyFactory:
     def __call__(self) -> _SeededMarkovVectorEnv:
         if self.single_thread:
             # Worker processes share the cores; several BLAS threads each only stall one another (docs/design_notes.md).
-            # Only BLAS: touching OpenMP (torch's) in a forked child can deadlock.
-            from threadpoolctl import threadpool_limits
-
-            threadpool_limits(1, user_api="blas")
+            limit_blas_threads()
         return _SeededMarkovVectorEnv(self.env_fn(), self.seed_offset)
 
 

@@ -26,8 +26,9 @@ from compass_sb3.cli import main as cli_main
 from compass_sb3.enjoy import build_parser as enjoy_parser
 from compass_sb3.enjoy import find_model
 from compass_sb3.enjoy import main as enjoy_main
+from compass_sb3.process import BLAS_THREAD_VARIABLES
 from compass_sb3.registration import env_constructor
-from compass_sb3.train import BLAS_THREAD_VARIABLES, AtomicEvalCallback
+from compass_sb3.train import AtomicEvalCallback
 from compass_sb3.train import main as train_main
 from compass_sb3.zoo import ConfigError, load_hyperparameters, parse_block
 

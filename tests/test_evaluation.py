@@ -24,6 +24,7 @@ from PIL import Image
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3 import evaluation as ev
 from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.process import BLAS_THREAD_VARIABLES
 
 TRAIN_ENV = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=5)
 TINY_NET = dict(d_model=32, n_heads=2)
@@ -148,6 +149,27 @@ def test_two_workers_give_the_same_rows_as_one(reference, two_workers):
     rows = raw_rows(two / "runs.csv")
     assert len(rows) == len(heuristic_rows) == 3 * N_RUNS // len(METHODS)
     assert sorted(map(str, without_timing(rows))) == sorted(map(str, without_timing(heuristic_rows)))
+
+
+def test_evaluation_workers_run_one_blas_thread():
+    import concurrent.futures
+    import importlib
+    import multiprocessing
+
+    from threadpoolctl import threadpool_info
+
+    def blas_threads(pool: concurrent.futures.Executor) -> set[int]:
+        with pool:
+            return {info["num_threads"] for info in pool.submit(threadpool_info).result() if info["user_api"] == "blas"}
+
+    if any(name in os.environ for name in BLAS_THREAD_VARIABLES):
+        pytest.skip("a BLAS thread variable is set")
+    context = multiprocessing.get_context("forkserver")
+    load_numpy = {"initializer": importlib.import_module, "initargs": ("numpy",)}
+    bare_pool = concurrent.futures.ProcessPoolExecutor(1, context, **load_numpy)
+    if max(blas_threads(bare_pool), default=1) < 2:
+        pytest.skip("a fresh process runs one BLAS thread here anyway")
+    assert blas_threads(ev.worker_pool(1)) == {1}
 
 
 def test_a_learned_method_without_a_model_file_is_skipped_not_replaced(two_workers):

@@ -1,0 +1,54 @@
+"""Process-wide settings for training and evaluating on a few CPU cores: BLAS threads and glibc's malloc.
+
+``compass train`` applies both at start, ``compass eval`` and the env worker processes of ``make_vec_env`` limit BLAS
+threads; a training script of your own can call them first. Each leaves the setting alone where the user has set the
+matching environment variables.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+
+from threadpoolctl import threadpool_limits
+
+# Variables that set BLAS threads; when the user sets one, the BLAS threads are left to it.
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+# glibc's mallopt parameters (malloc.h) and the free heap memory kept before it is returned to the kernel: more than
+# one update's activations (tens of MB each at the default setting).
+M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+KEPT_FREE_HEAP_BYTES = 256 * 2**20
+
+
+def limit_blas_threads() -> None:
+    """One BLAS thread in this process (where env copies compute their GPs), unless a BLAS thread variable is set.
+
+    Measured with ``OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1`` (docs/benchmarks.md): two runs side by side on 2 cores
+    made 60-65 agent-steps/s each against 41-43 with numpy's default threads, and a run alone lost nothing.
+    """
+    if not any(name in os.environ for name in BLAS_THREAD_VARIABLES):
+        import numpy  # noqa: F401  (threadpoolctl limits the BLAS libraries loaded so far: numpy's)
+
+        # Only BLAS: touching OpenMP (torch's) in a forked child can deadlock.
+        threadpool_limits(1, user_api="blas")
+
+
+def keep_freed_memory() -> None:
+    """Serve large allocations from glibc's heap and keep freed memory there, unless a glibc malloc variable is set.
+
+    By default glibc maps each allocation over its mmap threshold (at most 32 MB) afresh and unmaps it when freed, so
+    every minibatch of the update faults its activations' pages in again. Measured alone on 2 cores
+    (docs/benchmarks.md): one 4 800-step iteration of positions-only training took 88 s with 6.7M page faults and 19 s
+    of kernel time, and 70 s with 0.4-0.7M and 3 s this way (``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=268435456``),
+    for 0.3-0.4 GB more resident memory.
+
+    Process-wide and not undone; a no-op outside Linux.
+    """
+    user_set = any(name.startswith("MALLOC_") or name == "GLIBC_TUNABLES" for name in os.environ)
+    if user_set or not sys.platform.startswith("linux"):
+        return
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is not None:
+        mallopt(M_MMAP_MAX, 0)
+        mallopt(M_TRIM_THRESHOLD, KEPT_FREE_HEAP_BYTES)

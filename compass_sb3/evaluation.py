@@ -419,8 +419,9 @@ def plan_runs(args: argparse.Namespace, methods: list[str]) -> list[RunSpec]:
 def worker_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     """Processes that run the episodes; they share the cores, so each runs one BLAS thread (compass_sb3/process.py).
 
-    Two workers on 2 cores, under the same load (2026-12-18, docs/benchmarks.md), played 24 Auction and Random runs
-    (and wrote the reports) in 33-35 s with numpy's default BLAS threads and in 18-23 s with one.
+    Measured with ``OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1`` (2026-12-18, docs/benchmarks.md): two workers on 2
+    cores, under the same load, played 24 Auction and Random runs (and wrote the reports) in 33-35 s with numpy's
+    default BLAS threads and in 18-23 s with one.
     """
     context = multiprocessing.get_context("forkserver")
     return concurrent.futures.ProcessPoolExecutor(workers, context, initializer=limit_blas_threads)

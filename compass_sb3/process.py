@@ -1,7 +1,7 @@
 """Process-wide settings for training and evaluating on a few CPU cores: BLAS threads and glibc's malloc.
 
-``compass train`` applies both at start, ``compass eval`` and the env worker processes of ``make_vec_env`` limit BLAS
-threads; a training script of your own can call them first. Each leaves the setting alone where the user has set the
+``compass train`` applies both at start; the worker processes of ``compass eval`` and of ``make_vec_env`` limit BLAS
+threads. A training script of your own can call them first. Each leaves the setting alone where the user has set the
 matching environment variables.
 """
 
@@ -15,8 +15,8 @@ from threadpoolctl import threadpool_limits
 
 # Variables that set BLAS threads; when the user sets one, the BLAS threads are left to it.
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-# glibc's mallopt parameters (malloc.h) and the free heap memory kept before it is returned to the kernel: more than
-# one update's activations (tens of MB each at the default setting).
+# glibc's mallopt parameters (malloc.h), and the free top of the heap kept before it is returned to the kernel: more
+# than one update's activations (tens of MiB each at the default setting).
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
 KEPT_FREE_HEAP_BYTES = 256 * 2**20
 
@@ -35,17 +35,17 @@ def limit_blas_threads() -> None:
 
 
 def keep_freed_memory() -> None:
-    """Serve large allocations from glibc's heap and keep freed memory there, unless a glibc malloc variable is set.
+    """Serve large allocations from glibc's heap and keep freed memory there, unless a glibc malloc setting is given.
 
-    By default glibc maps each allocation over its mmap threshold (at most 32 MB) afresh and unmaps it when freed, so
+    By default glibc maps each allocation over its mmap threshold (at most 32 MiB) afresh and unmaps it when freed, so
     every minibatch of the update faults its activations' pages in again. Measured alone on 2 cores
-    (docs/benchmarks.md): one 4 800-step iteration of positions-only training took 88 s with 6.7M page faults and 19 s
-    of kernel time, and 70 s with 0.4-0.7M and 3 s this way (``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=268435456``),
-    for 0.3-0.4 GB more resident memory.
+    (docs/benchmarks.md): one 4 800-step iteration of positions-only training took 86-90 s with 6.7M page faults and
+    19 s of kernel time, and 65-76 s with 0.4-0.7M and 2-3 s this way, for 0.26-0.40 GiB more resident memory.
 
     Process-wide and not undone; a no-op outside Linux.
     """
-    user_set = any(name.startswith("MALLOC_") or name == "GLIBC_TUNABLES" for name in os.environ)
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    user_set = "glibc.malloc." in tunables or any(name.startswith("MALLOC_") for name in os.environ)
     if user_set or not sys.platform.startswith("linux"):
         return
     mallopt = getattr(ctypes.CDLL(None), "mallopt", None)

@@ -96,7 +96,8 @@ class _CopyFactory:
 
     def __call__(self) -> _SeededMarkovVectorEnv:
         if self.single_thread:
-            # Worker processes share the cores; several BLAS threads each only stall one another (docs/design_notes.md).
+            # Worker processes share the cores; several BLAS threads each only stall one another (docs/design_notes.md),
+            # unless the user has set a BLAS thread variable.
             limit_blas_threads()
         return _SeededMarkovVectorEnv(self.env_fn(), self.seed_offset)
 

@@ -354,8 +354,10 @@ def test_compass_train_keeps_freed_memory_unless_a_malloc_variable_is_set(tmp_pa
     bare = page_faults()
     after_train = page_faults(*train_args(tmp_path / "tuned"))
     after_train_with_variable = page_faults(*train_args(tmp_path / "with_variable"), MALLOC_ARENA_MAX="4")
+    after_train_with_other_tunable = page_faults(*train_args(tmp_path / "other"), GLIBC_TUNABLES="glibc.pthread.rseq=0")
     assert after_train * 3 <= bare  # freed tensors are reused instead of mapped afresh
     assert after_train_with_variable * 3 > bare  # the user's malloc settings stand
+    assert after_train_with_other_tunable * 3 <= bare  # a tunable of another part of glibc does not count
 
 
 # ----------------------------------------------------------------------------------------- train: bad flags

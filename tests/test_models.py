@@ -27,6 +27,8 @@ TRAINED_MODELS = {
     "no_presence_distance_k200_m3.zip": "no_presence_distance",
     "compass_positions_k200_m3.zip": "compass",
     "no_presence_distance_positions_k200_m3.zip": "no_presence_distance",
+    "compass_positions_seed21_k200_m3.zip": "compass",
+    "no_presence_distance_positions_seed21_k200_m3.zip": "no_presence_distance",
 }
 # Kept for a finding, not trained to the end (its card says so).
 UNFINISHED_MODELS = ("compass_node_info_gain_336k.zip",)

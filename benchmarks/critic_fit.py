@@ -7,6 +7,11 @@ on training-like episodes (``--seed``, away from the evaluation seeds), then pri
 - the Monte Carlo return of every step whose episode lies inside the rollouts (of the rewards as SB3's buffer holds
   them: at a truncation SB3 adds the discounted value of the last state), and the explained variance of the
   critic and of a linear fit on the remaining budget (the last entry of ``state``) against it, on held-out teams;
+- within each remaining budget (each level's mean taken out of the return and the critic): the explained variance
+  of the critic, and of a linear fit on the distance from each target to its nearest agent (sorted, from ``state``),
+  on held-out teams: how much of the return the state explains beyond the time left;
+- the value the rewards' mean rate would give if they went on after the mission, as SB3's bootstrap at a truncation
+  assumes (mean reward / (1 - gamma));
 - per remaining budget: the mean reward, the mean return and the critic's mean value.
 
     python benchmarks/critic_fit.py models/compass_k200_m3.zip --conf zoo_configs/compass.yml
@@ -44,6 +49,22 @@ def monte_carlo_returns(rewards: np.ndarray, starts: np.ndarray, gamma: float) -
     return returns
 
 
+def within_level(values: np.ndarray, levels: np.ndarray, fitted: np.ndarray) -> np.ndarray:
+    """``values`` less the mean of the ``fitted`` entries at their level."""
+    out = values.astype(np.float64)
+    for level in np.unique(levels):
+        chosen = levels == level
+        out[chosen] -= values[chosen & fitted].mean()
+    return out
+
+
+def nearest_agent_distances(state: np.ndarray, n_targets: int, n_agents: int) -> np.ndarray:
+    """(S, N) each target's distance to its nearest agent, sorted, from the env's ``state`` layout."""
+    targets = state[:, : 2 * n_targets].reshape(-1, n_targets, 1, 2)
+    agents = state[:, 4 * n_targets : 4 * n_targets + 2 * n_agents].reshape(-1, 1, n_agents, 2)
+    return np.sort(np.linalg.norm(targets - agents, axis=-1).min(2), axis=1)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("model", type=Path, help="a CompassPPO .zip")
@@ -64,7 +85,7 @@ def main(argv: list[str] | None = None) -> None:
     _, callback = model._setup_learn(10**9, None)
     callback.on_training_start({}, {})
     buffer = model.rollout_buffer
-    parts: dict[str, list[np.ndarray]] = {"values": [], "rewards": [], "starts": [], "budget": []}
+    parts: dict[str, list[np.ndarray]] = {"values": [], "rewards": [], "starts": [], "state": []}
     for _ in range(args.rollouts):
         model.collect_rollouts(model.env, callback, buffer, model.n_steps)
         gae_fit = explained_variance(buffer.values.ravel(), buffer.returns.ravel())
@@ -72,15 +93,17 @@ def main(argv: list[str] | None = None) -> None:
         parts["values"].append(buffer.values.copy())
         parts["rewards"].append(buffer.rewards.copy())
         parts["starts"].append(buffer.episode_starts.copy())
-        parts["budget"].append(buffer.observations["state"][..., -1].copy())
-    values, rewards, starts, budget = (np.concatenate(parts[k]) for k in ("values", "rewards", "starts", "budget"))
+        parts["state"].append(buffer.observations["state"].copy())
+    values, rewards, starts, state = (np.concatenate(parts[k]) for k in ("values", "rewards", "starts", "state"))
     env.close()
 
+    n_targets, n_agents = env.get_attr("n_targets")[0], env.get_attr("n_agents")[0]
     returns = monte_carlo_returns(rewards, starts, model.gamma)
     full = ~np.isnan(returns)
     team = np.broadcast_to(np.arange(returns.shape[1]) // model.team_size, returns.shape)[full]
     held_out = team % 2 == 1
-    y, v, b, r = returns[full], values[full], budget[full][:, None], rewards[full]
+    y, v, r, s = returns[full], values[full], rewards[full], state[full]
+    b = s[:, -1:]
     fit = LinearRegression().fit(b[~held_out], y[~held_out])
     print(f"steps with a whole episode: {full.sum()} of {full.size}; return mean {y.mean():.3f}, std {y.std():.3f}")
     critic_fit = explained_variance(v[held_out], y[held_out])
@@ -88,8 +111,18 @@ def main(argv: list[str] | None = None) -> None:
     print(f"EV against the return, held-out teams: critic {critic_fit:.3f}, linear fit on the remaining budget "
           f"{budget_fit:.3f}")  # fmt: skip
     print(f"critic's mean error (value - return): {(v - y).mean():+.3f}")
-    print("remaining budget | mean reward | mean return | critic's mean value")
     remaining = np.round(b[:, 0] * budget_steps).astype(int)
+    y_within, v_within = within_level(y, remaining, ~held_out), within_level(v, remaining, ~held_out)
+    distances = nearest_agent_distances(s, n_targets, n_agents)
+    distance_fit = LinearRegression().fit(distances[~held_out], y_within[~held_out])
+    critic_within = explained_variance(v_within[held_out], y_within[held_out])
+    distance_within = explained_variance(distance_fit.predict(distances[held_out]), y_within[held_out])
+    print(f"within each remaining budget (return std {y_within.std():.3f}), EV on held-out teams: critic "
+          f"{critic_within:.3f}, linear fit on the target-to-agent distances {distance_within:.3f}")  # fmt: skip
+    mean_reward = r[remaining > 1].mean()  # the last step's reward holds SB3's bootstrap
+    continued = mean_reward / (1 - model.gamma)
+    print(f"mean reward {mean_reward:.3f}; the value if it went on after the mission: {continued:.1f}")
+    print("remaining budget | mean reward | mean return | critic's mean value")
     for n in sorted(set(remaining), reverse=True):
         chosen = remaining == n
         print(f"{n:16d} | {r[chosen].mean():11.3f} | {y[chosen].mean():11.3f} | {v[chosen].mean():19.3f}")

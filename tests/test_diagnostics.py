@@ -8,6 +8,8 @@ import pytest
 import torch
 from conftest import make_env, masked_actions
 
+from compass_sb3.evaluation import RESULT_COLUMNS, append_row
+
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
@@ -93,3 +95,62 @@ def test_headroom_plays_every_method_on_the_same_episodes(capsys):
     rows = capsys.readouterr().out.splitlines()[2:]
     assert [row.split(" | ")[0] for row in rows] == ["auction", "auction"]
     assert not any("(Δ" in row for row in rows)  # the same method on the same episodes: no difference to print
+
+
+def test_critic_fit_returns_stop_at_each_episode_and_leave_cut_episodes_out():
+    critic_fit = load_script("critic_fit")
+    rewards = np.array([[1.0], [2.0], [3.0], [4.0], [5.0]])
+    starts = np.array([[1], [0], [1], [0], [0]])
+    returns = critic_fit.monte_carlo_returns(rewards, starts, gamma=0.5)
+    np.testing.assert_allclose(returns[:2, 0], [1 + 0.5 * 2, 2])  # the first episode ends before step 2
+    assert np.isnan(returns[2:, 0]).all()  # the second runs past the rollouts' end
+
+
+def test_critic_fit_takes_out_each_level_mean_of_the_fitted_entries():
+    critic_fit = load_script("critic_fit")
+    values = np.array([1.0, 3.0, 10.0, 20.0, 5.0])
+    levels = np.array([0, 0, 1, 1, 0])
+    fitted = np.array([True, True, True, False, False])
+    np.testing.assert_allclose(critic_fit.within_level(values, levels, fitted), [-1, 1, 0, 10, 3])
+
+
+def test_critic_fit_reads_target_to_agent_distances_from_the_state_layout():
+    critic_fit = load_script("critic_fit")
+    env = make_env(n_agents=2, n_targets=3)
+    env.reset(seed=5)
+    state = env.state()[None]
+    targets = env.routes.positions(env.time)
+    agents = env.graph.positions[env.agent_nodes]
+    expected = np.sort(np.linalg.norm(targets[:, None] - agents[None], axis=-1).min(1))
+    np.testing.assert_allclose(critic_fit.nearest_agent_distances(state, 3, 2)[0], expected, rtol=1e-5)
+
+
+def write_runs(folder: Path, deltas: dict[str, list[float]]) -> None:
+    """A runs.csv with COMPASS at 0.5 on every metric and each other method at 0.5 + its Δ of each run."""
+    folder.mkdir()
+    for method, per_run in {"compass": [0.0] * len(next(iter(deltas.values()))), **deltas}.items():
+        for run, delta in enumerate(per_run):
+            row = dict.fromkeys(("avg_unc", "jsd", "rmse", "min_visits", "avg_visits"), 0.5 + delta)
+            row.update(method=method, n_nodes=200, n_agents=3, n_targets=8, budget=2, run=run, seed=100_000 + run,
+                       team_return=1.0, inference_ms=1.0, unc_over_time="1 0.9 0.8")  # fmt: skip
+            append_row(folder / "runs.csv", row, RESULT_COLUMNS)
+
+
+def test_pooled_delta_averages_the_folders_run_by_run(tmp_path, capsys):
+    pooled_delta = load_script("pooled_delta")
+    write_runs(tmp_path / "a", {"no_presence": [0.1, 0.2, 0.3]})
+    write_runs(tmp_path / "b", {"no_presence:seed11": [0.3, 0.0, 0.3]})
+    pooled_delta.main([str(tmp_path / "a"), str(tmp_path / "b"), "--methods", "no_presence", "no_presence:seed11"])
+    avg_unc = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| Avg Unc"))
+    pooled = np.array([0.2, 0.1, 0.3])  # the two folders' Δ averaged per run
+    se = pooled.std(ddof=1) / np.sqrt(3)
+    assert avg_unc.split(" | ")[1:] == ["+0.200 ± 0.058", "+0.200 ± 0.100", f"+0.200 ± {se:.3f} |"]
+
+
+def test_pooled_delta_refuses_a_name_count_that_matches_no_folder_count(tmp_path):
+    pooled_delta = load_script("pooled_delta")
+    write_runs(tmp_path / "a", {"no_presence": [0.1, 0.2]})
+    with pytest.raises(SystemExit, match="--methods: give one name, or one per folder"):
+        pooled_delta.main([str(tmp_path / "a"), str(tmp_path / "a"), "--methods", "a", "b", "c"])
+    with pytest.raises(SystemExit, match="no runs of 'no_spatial_attention'"):
+        pooled_delta.main([str(tmp_path / "a"), "--methods", "no_spatial_attention"])

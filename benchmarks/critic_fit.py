@@ -12,6 +12,8 @@ on training-like episodes (``--seed``, away from the evaluation seeds), then pri
   on held-out teams: how much of the return the state explains beyond the time left;
 - the value the rewards' mean rate would give if they went on after the mission, as SB3's bootstrap at a truncation
   assumes (mean reward / (1 - gamma));
+- within each remaining budget of two or more steps, the return's std against what independent rewards with the
+  same std per step would give (discounted, the last step left out): larger means consecutive rewards correlate;
 - per remaining budget: the mean reward, the mean return and the critic's mean value.
 
     python benchmarks/critic_fit.py models/compass_k200_m3.zip --conf zoo_configs/compass.yml
@@ -119,9 +121,16 @@ def main(argv: list[str] | None = None) -> None:
     distance_within = explained_variance(distance_fit.predict(distances[held_out]), y_within[held_out])
     print(f"within each remaining budget (return std {y_within.std():.3f}), EV on held-out teams: critic "
           f"{critic_within:.3f}, linear fit on the target-to-agent distances {distance_within:.3f}")  # fmt: skip
-    mean_reward = r[remaining > 1].mean()  # the last step's reward holds SB3's bootstrap
+    in_mission = remaining > 1  # the last step's reward holds SB3's bootstrap
+    mean_reward, reward_std = r[in_mission].mean(), r[in_mission].std()
     continued = mean_reward / (1 - model.gamma)
-    print(f"mean reward {mean_reward:.3f}; the value if it went on after the mission: {continued:.1f}")
+    print(f"mean reward {mean_reward:.3f} (std {reward_std:.3f}); the value if it went on after the mission: "
+          f"{continued:.1f}")  # fmt: skip
+    levels = sorted(set(remaining[in_mission]))
+    observed = np.mean([y_within[remaining == n].var() for n in levels])
+    independent = np.mean([reward_std**2 * (model.gamma ** (2 * np.arange(n - 1))).sum() for n in levels])
+    print(f"within each remaining budget of 2+ steps, return std {np.sqrt(observed):.3f}; independent rewards of "
+          f"that std before the last step would give {np.sqrt(independent):.3f}")  # fmt: skip
     print("remaining budget | mean reward | mean return | critic's mean value")
     for n in sorted(set(remaining), reverse=True):
         chosen = remaining == n

@@ -125,13 +125,13 @@ def test_critic_fit_reads_target_to_agent_distances_from_the_state_layout():
     np.testing.assert_allclose(critic_fit.nearest_agent_distances(state, 3, 2)[0], expected, rtol=1e-5)
 
 
-def write_runs(folder: Path, deltas: dict[str, list[float]]) -> None:
+def write_runs(folder: Path, deltas: dict[str, list[float]], first_seed: int = 100_000) -> None:
     """A runs.csv with COMPASS at 0.5 on every metric and each other method at 0.5 + its Δ of each run."""
     folder.mkdir()
     for method, per_run in {"compass": [0.0] * len(next(iter(deltas.values()))), **deltas}.items():
         for run, delta in enumerate(per_run):
             row = dict.fromkeys(("avg_unc", "jsd", "rmse", "min_visits", "avg_visits"), 0.5 + delta)
-            row.update(method=method, n_nodes=200, n_agents=3, n_targets=8, budget=2, run=run, seed=100_000 + run,
+            row.update(method=method, n_nodes=200, n_agents=3, n_targets=8, budget=2, run=run, seed=first_seed + run,
                        team_return=1.0, inference_ms=1.0, unc_over_time="1 0.9 0.8")  # fmt: skip
             append_row(folder / "runs.csv", row, RESULT_COLUMNS)
 
@@ -147,10 +147,13 @@ def test_pooled_delta_averages_the_folders_run_by_run(tmp_path, capsys):
     assert avg_unc.split(" | ")[1:] == ["+0.200 ± 0.058", "+0.200 ± 0.100", f"+0.200 ± {se:.3f} |"]
 
 
-def test_pooled_delta_refuses_a_name_count_that_matches_no_folder_count(tmp_path):
+def test_pooled_delta_refuses_name_counts_missing_methods_and_folders_of_other_episodes(tmp_path):
     pooled_delta = load_script("pooled_delta")
     write_runs(tmp_path / "a", {"no_presence": [0.1, 0.2]})
     with pytest.raises(SystemExit, match="--methods: give one name, or one per folder"):
         pooled_delta.main([str(tmp_path / "a"), str(tmp_path / "a"), "--methods", "a", "b", "c"])
     with pytest.raises(SystemExit, match="no runs of 'no_spatial_attention'"):
         pooled_delta.main([str(tmp_path / "a"), "--methods", "no_spatial_attention"])
+    write_runs(tmp_path / "b", {"no_presence": [0.1, 0.2]}, first_seed=300_000)
+    with pytest.raises(SystemExit, match="share no episode seed"):
+        pooled_delta.main([str(tmp_path / "a"), str(tmp_path / "b"), "--methods", "no_presence"])

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> None:
     config = load_hyperparameters(args.conf, args.env)
     config.env_kwargs.update(parse_override(args.env_kwargs, "--env-kwargs"))
     env = build_vec_env(config, args.teams, seed=args.seed)
-    budget_steps = env.get_attr("budget")[0]
+    budget_steps, n_targets, n_agents = (env.get_attr(name)[0] for name in ("budget", "n_targets", "n_agents"))
     model = CompassPPO.load(args.model, env=env, device="cpu", tensorboard_log=None)
     _, callback = model._setup_learn(10**9, None)
     callback.on_training_start({}, {})
@@ -99,7 +99,6 @@ def main(argv: list[str] | None = None) -> None:
     values, rewards, starts, state = (np.concatenate(parts[k]) for k in ("values", "rewards", "starts", "state"))
     env.close()
 
-    n_targets, n_agents = env.get_attr("n_targets")[0], env.get_attr("n_agents")[0]
     returns = monte_carlo_returns(rewards, starts, model.gamma)
     full = ~np.isnan(returns)
     team = np.broadcast_to(np.arange(returns.shape[1]) // model.team_size, returns.shape)[full]

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from compass_sb3.evaluation import COMPARISON_METRICS, read_results, standard_error
+from compass_sb3.evaluation import COMPARISON_METRICS, mean_se, read_results
 
 
 def run_deltas(folder: Path, method: str, reference: str, n_nodes: int, n_agents: int) -> dict[str, dict[int, float]]:
@@ -38,10 +38,6 @@ def run_deltas(folder: Path, method: str, reference: str, n_nodes: int, n_agents
         }
         for metric, _, _ in COMPARISON_METRICS
     }
-
-
-def mean_se(values: np.ndarray, digits: int) -> str:
-    return f"{values.mean():+.{digits}f} ± {standard_error(values):.{digits}f}"
 
 
 def one_per_folder(values: list[str], folders: list[Path], flag: str) -> list[str]:
@@ -76,9 +72,9 @@ def main(argv: list[str] | None = None) -> None:
     print("| Metric | " + " | ".join(columns) + f" | pooled ({len(common)} episodes in every folder) |")
     print("|---|" + "---:|" * (len(deltas) + 1))
     for metric, label, _ in COMPARISON_METRICS:
-        cells = [mean_se(np.array(list(d[metric].values())), args.digits) for d in deltas]
+        cells = [mean_se(np.array(list(d[metric].values())), signed=True, digits=args.digits) for d in deltas]
         pooled = np.array([np.mean([d[metric][run] for d in deltas]) for run in common])
-        print(f"| {label} | " + " | ".join(cells) + f" | {mean_se(pooled, args.digits)} |")
+        print(f"| {label} | " + " | ".join(cells) + f" | {mean_se(pooled, signed=True, digits=args.digits)} |")
 
 
 if __name__ == "__main__":

@@ -471,10 +471,10 @@ def standard_error(values: np.ndarray) -> float:
     return float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
 
 
-def mean_se(values: np.ndarray, signed: bool = False) -> str:
-    """``mean ± SE`` to three decimals, the mean alone for one run; ``signed`` writes the sign of a positive mean."""
-    mean = f"{np.mean(values):{'+' if signed else ''}.3f}"
-    return f"{mean} ± {standard_error(values):.3f}" if len(values) > 1 else mean
+def mean_se(values: np.ndarray, signed: bool = False, digits: int = 3) -> str:
+    """``mean ± SE`` to ``digits`` decimals, the mean alone for one run; ``signed`` writes a positive mean's sign."""
+    mean = f"{np.mean(values):{'+' if signed else ''}.{digits}f}"
+    return f"{mean} ± {standard_error(values):.{digits}f}" if len(values) > 1 else mean
 
 
 def _select(rows, **where) -> list[dict[str, Any]]:

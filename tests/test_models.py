@@ -29,6 +29,7 @@ TRAINED_MODELS = {
     "no_presence_distance_positions_k200_m3.zip": "no_presence_distance",
     "compass_positions_seed21_k200_m3.zip": "compass",
     "no_presence_distance_positions_seed21_k200_m3.zip": "no_presence_distance",
+    "compass_d128_k200_m3.zip": "compass",
 }
 # Kept for a finding, not trained to the end (its card says so).
 UNFINISHED_MODELS = ("compass_node_info_gain_336k.zip",)

@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     model = CompassPPO.load(args.model, device="cpu")
     if not model.policy.spatial_attention:
         parser.error(f"model {args.model} has no spatial attention (spatial_attention=False)")
+    if model.policy.spatial_attention_scope != "graph":
+        parser.error(f"model {args.model} attends to graph neighbours only: its attention is local by construction")
     layers = model.policy.networks[0].encoder.spatial.layers
     captured: list[list[torch.Tensor]] = [[] for _ in layers]
     for index, layer in enumerate(layers):

@@ -20,7 +20,12 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from compass_sb3.policies.layout import ObservationLayout, agents_from_state, targets_from_node_features
-from compass_sb3.policies.networks import NeighbourAttentionActor, SpatioTemporalEncoder, ValueHead
+from compass_sb3.policies.networks import (
+    SPATIAL_ATTENTION_SCOPES,
+    NeighbourAttentionActor,
+    SpatioTemporalEncoder,
+    ValueHead,
+)
 from compass_sb3.validation import is_integer, require
 
 # Observation keys the encoder reads; equal across the agents of one team decision.
@@ -54,6 +59,8 @@ class CompassPolicy(ActorCriticPolicy):
         with ``presence=False``: the actor cannot see where its teammates are, docs/policy.md)
     :param spatial_attention: Transformer over the nodes ("No SpatialAttn" ablation: False, neighbour mean pooling)
     :param temporal_attention: attention over the history ("No TemporalAttn" ablation: False, uniform average)
+    :param spatial_attention_scope: the nodes each node's spatial attention reads: "graph" (all nodes, the paper) or
+        "neighbours" (itself and its graph neighbours, ours; needs ``spatial_attention=True``)
     :param share_parameters: one network for all agents (STAMP*: False, one network per agent)
     :param centralized_critic: feed the env's ``state`` to the critic (STAMP*: False)
     :param agent_embedding: add a learned embedding of the agent's index to the actor's query (ours, not in the
@@ -77,6 +84,7 @@ class CompassPolicy(ActorCriticPolicy):
         nearest_agent_distance: bool = True,
         spatial_attention: bool = True,
         temporal_attention: bool = True,
+        spatial_attention_scope: str = "graph",
         share_parameters: bool = True,
         centralized_critic: bool = True,
         agent_embedding: bool = False,
@@ -102,6 +110,17 @@ class CompassPolicy(ActorCriticPolicy):
                     "agent_embedding": agent_embedding}  # fmt: skip
         for name, value in switches.items():
             require(name, value, isinstance(value, bool), "True or False")
+        require(
+            "spatial_attention_scope",
+            spatial_attention_scope,
+            spatial_attention_scope in SPATIAL_ATTENTION_SCOPES,
+            " or ".join(repr(scope) for scope in SPATIAL_ATTENTION_SCOPES),
+        )
+        if spatial_attention_scope != "graph" and not spatial_attention:
+            raise ValueError(
+                f"spatial_attention_scope={spatial_attention_scope!r} needs spatial_attention=True (without spatial "
+                "attention each layer averages a node with its graph neighbours)"
+            )
         self.d_model = d_model
         self.n_heads = n_heads
         self.n_layers = n_layers
@@ -110,6 +129,7 @@ class CompassPolicy(ActorCriticPolicy):
         self.nearest_agent_distance = nearest_agent_distance
         self.spatial_attention = spatial_attention
         self.temporal_attention = temporal_attention
+        self.spatial_attention_scope = spatial_attention_scope
         self.share_parameters = share_parameters
         self.centralized_critic = centralized_critic
         self.agent_embedding = agent_embedding
@@ -132,6 +152,7 @@ class CompassPolicy(ActorCriticPolicy):
             nearest_agent_distance=self.nearest_agent_distance,
             spatial_attention=self.spatial_attention,
             temporal_attention=self.temporal_attention,
+            spatial_attention_scope=self.spatial_attention_scope,
         )
 
     def _build(self, lr_schedule: Schedule) -> None:

@@ -17,6 +17,9 @@ from compass_sb3.policies.layout import LAPLACIAN_ENCODING_DIM, ObservationLayou
 LOGIT_CLIP = 10.0
 # Masked moves get this logit: exp underflows to exactly 0, while softmax and entropy stay finite.
 MASKED_LOGIT = -1e9
+# What a node's spatial attention may read: every node of the graph (the paper's spatial encoder) or only itself and
+# its graph neighbours (ours: the locality that the "No SpatialAttn" mean pooling builds in, docs/policy.md).
+SPATIAL_ATTENTION_SCOPES = ("graph", "neighbours")
 
 
 def masked_mean(values: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
@@ -120,6 +123,17 @@ class NeighbourMeanPooling(nn.Module):
         return nodes
 
 
+def neighbour_attention_mask(graph_neighbors: torch.Tensor, n_heads: int) -> torch.Tensor:
+    """(B, K, A) neighbour indices to the (B * n_heads, K, K) mask of ``nn.MultiheadAttention``: True blocks.
+
+    Each node may attend to itself and its graph neighbours (padding repeats the node's own index).
+    """
+    batch, n_nodes, _ = graph_neighbors.shape
+    allowed = torch.eye(n_nodes, dtype=torch.bool, device=graph_neighbors.device).repeat(batch, 1, 1)
+    allowed.scatter_(2, graph_neighbors, True)
+    return (~allowed).repeat_interleave(n_heads, dim=0)
+
+
 class SpatioTemporalEncoder(nn.Module):
     """Node embeddings ``e_final`` of one observation (paper Fig. 2: input projection, temporal, spatial encoders).
 
@@ -130,8 +144,10 @@ class SpatioTemporalEncoder(nn.Module):
     :param ff_dim: feed-forward width of the spatial Transformer
     :param presence: use the presence flag and the presence embedding
     :param nearest_agent_distance: append the distance to the nearest agent to the final embedding
-    :param spatial_attention: Transformer over all nodes (False: mean pooling over graph neighbours)
+    :param spatial_attention: Transformer over the nodes (False: mean pooling over graph neighbours)
     :param temporal_attention: attention over the history (False: uniform average)
+    :param spatial_attention_scope: the nodes each node's spatial attention reads: "graph" (all nodes, the paper)
+        or "neighbours" (itself and its graph neighbours, ours)
     """
 
     def __init__(
@@ -145,8 +161,11 @@ class SpatioTemporalEncoder(nn.Module):
         nearest_agent_distance: bool,
         spatial_attention: bool,
         temporal_attention: bool,
+        spatial_attention_scope: str = "graph",
     ) -> None:
         super().__init__()
+        self.n_heads = n_heads
+        self.spatial_attention_scope = spatial_attention_scope
         self.presence = presence
         self.nearest_agent_distance = nearest_agent_distance
         self.input_projection = InputProjection(layout, d_model, presence)
@@ -175,6 +194,8 @@ class SpatioTemporalEncoder(nn.Module):
             nodes = nodes + self.presence_embedding(present_now)
         if isinstance(self.spatial, NeighbourMeanPooling):
             nodes = self.spatial(nodes, obs["graph_neighbors"].long())
+        elif self.spatial_attention_scope == "neighbours":
+            nodes = self.spatial(nodes, mask=neighbour_attention_mask(obs["graph_neighbors"].long(), self.n_heads))
         else:
             nodes = self.spatial(nodes)
         if self.nearest_agent_distance:

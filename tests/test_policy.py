@@ -8,6 +8,7 @@ from stable_baselines3.common.utils import obs_as_tensor
 
 from compass_sb3 import make_vec_env
 from compass_sb3.policies import CompassPolicy
+from compass_sb3.policies.compass_policy import TEAM_KEYS
 
 SMALL = dict(n_nodes=30, k_neighbors=6, n_agents=3, n_targets=2, budget=6)
 TINY_NET = dict(d_model=32, n_heads=2)
@@ -114,6 +115,37 @@ def test_ablations_build_and_give_valid_distributions(vec_env, batch, variant):
     assert values.shape == (len(actions), 1) and torch.isfinite(log_prob).all()
     reference = make_policy(vec_env)
     assert sum(p.numel() for p in policy.parameters()) != sum(p.numel() for p in reference.parameters())
+
+
+def test_neighbour_scope_attends_to_graph_neighbours_only(vec_env, batch):
+    """A node's embedding changes with a neighbour's history; with the neighbour scope, not with a far node's."""
+    team = {key: batch[key][:1].float() for key in TEAM_KEYS}
+    neighbours = team["graph_neighbors"][0].long()
+    node = 0
+    near = next(j for j in neighbours[node].tolist() if j != node)
+    far = next(j for j in range(len(neighbours)) if j != node and j not in neighbours[node].tolist())
+
+    def embedding_of_node(encoder, changed_node=None):
+        obs = {**team, "node_history": team["node_history"].clone()}
+        if changed_node is not None:
+            obs["node_history"][0, changed_node] += 1.0
+        with torch.no_grad():
+            return encoder(obs)[0, node]
+
+    for scope, far_node_matters in (("graph", True), ("neighbours", False)):
+        policy = make_policy(vec_env, spatial_attention_scope=scope)
+        assert policy._get_constructor_parameters()["spatial_attention_scope"] == scope
+        encoder = policy.networks[0].encoder
+        unchanged = embedding_of_node(encoder)
+        assert not torch.allclose(unchanged, embedding_of_node(encoder, near))
+        assert torch.allclose(unchanged, embedding_of_node(encoder, far), atol=1e-6) != far_node_matters, scope
+
+
+def test_spatial_attention_scope_is_validated(vec_env):
+    with pytest.raises(ValueError, match="spatial_attention_scope must be 'graph' or 'neighbours', got 'local'"):
+        make_policy(vec_env, spatial_attention_scope="local")
+    with pytest.raises(ValueError, match="needs spatial_attention=True"):
+        make_policy(vec_env, spatial_attention=False, spatial_attention_scope="neighbours")
 
 
 def test_unshared_parameters_give_each_agent_its_own_network(vec_env, batch):

@@ -569,13 +569,16 @@ def comparison(
     :param n_nodes: K of the setting
     :param n_agents: M of the setting
     :param reference: the method every other is compared against
-    :return: the markdown table, or "" when the reference or every other method has no runs there
+    :return: the markdown table, or one line saying why there is none (the reference, or every other method, has no
+        runs there)
     """
     rows = _select(rows, n_nodes=n_nodes, n_agents=n_agents)
     reference_runs = {row["run"]: row for row in _select(rows, method=reference)}
     others = [m for m in methods if m != reference and _select(rows, method=m)]
-    if not reference_runs or not others:
-        return ""
+    if not reference_runs:
+        return f"No runs of {reference} at K={n_nodes}, M={n_agents} to compare against: choose one with --reference.\n"
+    if not others:
+        return f"Only {reference} has runs at K={n_nodes}, M={n_agents}: nothing to compare it with.\n"
     name_shown = method_label(reference)
     lines = [f"K={n_nodes}, M={n_agents}: mean ± standard error; Δ = method - {name_shown} over the paired runs", ""]
     lines += [

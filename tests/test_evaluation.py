@@ -486,7 +486,11 @@ def test_comparison_pairs_the_runs_and_grades_the_differences():
         assert table[("Avg Unc", method)][2] == expected
     # The unpaired spread of the episodes (std of base, about 0.15) would hide a 0.05 shift; the pairing shows it.
     assert float(table[("Avg Unc", "Auction")][2].split(" ± ")[1]) < 0.01
-    assert ev.comparison([r for r in rows if r["method"] != "compass"], list(shifts), 200, 3) == ""
+    # Without the reference's runs, or with nothing beside them, the file says so in one line instead of a table.
+    text = ev.comparison([r for r in rows if r["method"] != "compass"], list(shifts), 200, 3)
+    assert "|" not in text and "No runs of compass at K=200, M=3" in text and "--reference" in text
+    text = ev.comparison([r for r in rows if r["method"] == "compass"], list(shifts), 200, 3)
+    assert "|" not in text and "Only compass has runs" in text
     # Another reference: every difference is taken against it, and the verdict says whether it is the better one.
     text = ev.comparison(rows, ["compass", "auction", "random", "coverage"], 200, 3, reference="coverage")
     assert "| Coverage better |" in text and "Δ = method - Coverage" in text

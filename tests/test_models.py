@@ -32,6 +32,8 @@ TRAINED_MODELS = {
     "compass_d128_k200_m3.zip": "compass",
     "no_spatial_attention_d128_k200_m3.zip": "no_spatial_attention",
     "no_presence_d128_k200_m3.zip": "no_presence",
+    "no_spatial_attention_d128_seed21_k200_m3.zip": "no_spatial_attention",
+    "compass_neighbour_scope_d128_k200_m3.zip": "compass",
 }
 # Kept for a finding, not trained to the end (its card says so).
 UNFINISHED_MODELS = ("compass_node_info_gain_336k.zip",)

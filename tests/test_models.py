@@ -35,6 +35,7 @@ TRAINED_MODELS = {
     "no_spatial_attention_d128_seed21_k200_m3.zip": "no_spatial_attention",
     "compass_neighbour_scope_d128_k200_m3.zip": "compass",
     "no_presence_neighbour_scope_d128_k200_m3.zip": "no_presence",
+    "compass_neighbour_scope_d128_seed21_k200_m3.zip": "compass",
 }
 # Kept for a finding, not trained to the end (its card says so).
 UNFINISHED_MODELS = ("compass_node_info_gain_336k.zip",)

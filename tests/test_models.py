@@ -36,6 +36,8 @@ TRAINED_MODELS = {
     "compass_neighbour_scope_d128_k200_m3.zip": "compass",
     "no_presence_neighbour_scope_d128_k200_m3.zip": "no_presence",
     "compass_neighbour_scope_d128_seed21_k200_m3.zip": "compass",
+    "no_presence_neighbour_scope_d128_seed21_k200_m3.zip": "no_presence",
+    "no_temporal_attention_neighbour_scope_d128_k200_m3.zip": "no_temporal_attention",
 }
 # Kept for a finding, not trained to the end (its card says so).
 UNFINISHED_MODELS = ("compass_node_info_gain_336k.zip",)

@@ -31,7 +31,7 @@ from stable_baselines3.common.utils import explained_variance
 
 from compass_sb3.ppo import CompassPPO
 from compass_sb3.train import build_vec_env
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 from compass_sb3.zoo import load_hyperparameters, parse_override
 
 

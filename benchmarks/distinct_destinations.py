@@ -27,7 +27,7 @@ from compass_sb3.evaluation import METHOD_ENV_KWARGS, METHOD_SWITCHES, RunSpec, 
 from compass_sb3.ppo import CompassPPO
 from compass_sb3.registration import PAPER_SETTING
 from compass_sb3.team_moves import draw_team_moves
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 
 
 def play(model_path: str, method: str, episodes: int, seed: int, distinct: bool) -> np.ndarray:

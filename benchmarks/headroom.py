@@ -29,7 +29,7 @@ from compass_sb3.evaluation import (
 )
 from compass_sb3.policies.layout import targets_from_node_features
 from compass_sb3.registration import PAPER_SETTING
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 
 TRUE_TARGET_AUCTION = "true_target_auction"
 

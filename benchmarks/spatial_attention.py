@@ -26,7 +26,7 @@ import torch
 from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.ppo import CompassPPO
 from compass_sb3.registration import PAPER_SETTING
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 
 # How many of the most-attended nodes the top-mass column sums (the degree of the paper's k-NN graph, k=10).
 TOP_NODES = 10

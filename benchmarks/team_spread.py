@@ -29,7 +29,7 @@ from compass_sb3.evaluation import (
     parse_models,
 )
 from compass_sb3.registration import PAPER_SETTING
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 
 
 def team_spread(method: str, model_path: str | None, episodes: int, seed: int) -> np.ndarray:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from compass_sb3 import evaluation, train
 from compass_sb3.registration import ENV_IDS, PAPER_SETTING
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 
 DEMO_ENV = "PersistentMonitoringTiny-v0"
 # Agent steps of the brief training run (about a minute here) and evaluation runs per method on its setting.

@@ -26,7 +26,7 @@ import yaml
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.registration import env_constructor
 from compass_sb3.train import experiment_folders
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 from compass_sb3.zoo import ConfigError, algorithm, parse_override
 
 GIF_FRAME_MS = 250

@@ -38,7 +38,7 @@ import numpy as np
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.process import limit_blas_threads
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 from compass_sb3.zoo import parse_override
 
 if TYPE_CHECKING:

@@ -32,7 +32,7 @@ from compass_sb3.ppo import CompassPPO
 from compass_sb3.process import keep_freed_memory, limit_blas_threads
 from compass_sb3.registration import env_constructor
 from compass_sb3.tuning import NoTrialCompletedError, optimize
-from compass_sb3.validation import positive_int
+from compass_sb3.arguments import positive_int
 from compass_sb3.vec_env import make_vec_env
 from compass_sb3.zoo import ConfigError, Hyperparameters, algorithm, load_hyperparameters, parse_override
 

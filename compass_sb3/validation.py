@@ -6,7 +6,6 @@ weight is meant is a mistake, and none of these predicates accept one.
 
 from __future__ import annotations
 
-import argparse
 from typing import Any
 
 import numpy as np
@@ -28,13 +27,3 @@ def require(name: str, value: Any, ok: bool, allowed: str) -> None:
     if not ok:
         raise ValueError(f"{name} must be {allowed}, got {value!r}")
 
-
-def positive_int(text: str) -> int:
-    """An argparse ``type``: an integer >= 1 (argparse then names the flag in its error message)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
-    return value

@@ -19,7 +19,7 @@ _EXPORTS = {
     "CompassVecEnv": "compass_sb3.vec_env",
     "make_vec_env": "compass_sb3.vec_env",
 }
-__all__ = [*_EXPORTS, "__version__"]
+__all__ = ["CompassPPO", "CompassPolicy", "CompassVecEnv", "make_vec_env", "__version__"]
 
 # In a source checkout envs/, policies/ and zoo_configs/ sit beside this folder (setup.cfg's package_dir installs them
 # inside compass_sb3): with the checkout's root on sys.path (Python started there), this folder shadows an installed

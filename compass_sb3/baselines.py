@@ -1,6 +1,6 @@
 """The paper's heuristic baselines (Section V-A), acting through the PettingZoo API from observations alone.
 
-Each baseline is a :class:`TeamPolicy`: ``reset(observations)`` at the start of an episode, then
+Each baseline is a :class:`~compass_sb3.episode.TeamPolicy`: ``reset(observations)`` at the start of an episode, then
 ``act(observations) -> actions`` every step, like a trained model's ``act``. They read the graph (node coordinates
 and the neighbour table) and the shared GP belief from the observation, as a learned policy does; none looks at
 the env's hidden state.
@@ -24,9 +24,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
+from compass_sb3.episode import Observations, TeamPolicy
 from compass_sb3.policies.layout import targets_from_node_features
-
-Observations = dict[str, dict[str, np.ndarray]]
 
 # Bids decay with path distance on this scale (about two edges at K = 200): a near, fairly uncertain target beats
 # a far, very uncertain one.
@@ -67,17 +66,6 @@ class ObservedGraph:
         hops = self.neighbors[node, candidates]
         edge = np.linalg.norm(self.positions[hops] - self.positions[node], axis=1)
         return int(candidates[np.argmin(edge + self.distances[hops, goal])])
-
-
-class TeamPolicy:
-    """A policy for all agents of a team: ``reset`` at the start of an episode, then ``act`` every step."""
-
-    def reset(self, observations: Observations, seed: int | None = None) -> None:
-        """Start an episode (the default keeps nothing)."""
-
-    def act(self, observations: Observations) -> dict[str, int]:
-        """One action index per agent (into its ``neighbors`` row) for this step's observations."""
-        raise NotImplementedError
 
 
 class RandomPolicy(TeamPolicy):

@@ -16,6 +16,7 @@ Writes ``<output>/<env>_seed<seed>.gif`` (one frame per step: trajectories over 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -23,10 +24,11 @@ from typing import Any
 import numpy as np
 import yaml
 
+from compass_sb3.arguments import positive_int
+from compass_sb3.episode import ModelTeamPolicy, play_episode
+from compass_sb3.experiment import run_folders
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.registration import env_constructor
-from compass_sb3.train import experiment_folders
-from compass_sb3.arguments import positive_int
 from compass_sb3.zoo import ConfigError, algorithm, parse_override
 
 GIF_FRAME_MS = 250
@@ -34,20 +36,37 @@ GIF_FRAME_MS = 250
 ENJOY_ENV_KWARGS = {"render_mode": "rgb_array", "track_metrics": True}
 
 
-def find_model(args: argparse.Namespace) -> Path:
-    """The model file the flags name: ``-i``, or the final/best/checkpoint model of an experiment folder."""
-    if args.trained_agent is not None:
-        if not args.trained_agent.is_file():
-            raise ConfigError(f"-i: no such model file {args.trained_agent}")
-        return args.trained_agent
-    root = args.log_folder / args.algo
-    runs = experiment_folders(args.log_folder, args.algo, args.env)
+def find_model(
+    log_folder: Path = Path("logs"),
+    algo: str = "compass_ppo",
+    env_id: str = "PersistentMonitoring-v0",
+    exp_id: int = 0,
+    load_best: bool = False,
+    load_checkpoint: int | None = None,
+    trained_agent: Path | None = None,
+) -> Path:
+    """The model file to play: ``trained_agent``, or the final/best/checkpoint model of a run folder.
+
+    :param log_folder: the log folder of ``compass train``
+    :param algo: the algorithm's name
+    :param env_id: the env id
+    :param exp_id: the run number (0: the latest)
+    :param load_best: the best evaluated model, not the final one
+    :param load_checkpoint: the checkpoint of this many agent steps
+    :param trained_agent: a model file outside the log folder (``-i``)
+    """
+    if trained_agent is not None:
+        if not trained_agent.is_file():
+            raise ConfigError(f"-i: no such model file {trained_agent}")
+        return trained_agent
+    root = log_folder / algo
+    runs = run_folders(log_folder, algo, env_id)
     if not runs:
-        raise ConfigError(f"no experiment of {args.env} under {root}")
-    folder = runs[-1] if args.exp_id == 0 else root / f"{args.env}_{args.exp_id}"
-    name = "best_model.zip" if args.load_best else f"{args.env}.zip"
-    if args.load_checkpoint is not None:
-        name = f"rl_model_{args.load_checkpoint}_steps.zip"
+        raise ConfigError(f"no experiment of {env_id} under {root}")
+    folder = runs[-1] if exp_id == 0 else root / f"{env_id}_{exp_id}"
+    name = "best_model.zip" if load_best else f"{env_id}.zip"
+    if load_checkpoint is not None:
+        name = f"rl_model_{load_checkpoint}_steps.zip"
     if not (folder / name).is_file():
         raise ConfigError(f"no model {folder / name}")
     return folder / name
@@ -71,40 +90,59 @@ def write_gif(path: Path, frames: list[np.ndarray]) -> None:
         images[0].save(tmp, save_all=True, append_images=images[1:], duration=GIF_FRAME_MS, loop=0)
 
 
-def run(args: argparse.Namespace) -> list[dict[str, float]]:
-    """Play ``-n`` episodes of the selected model, writing a GIF and a metrics JSON each; returns the metrics."""
-    env_kwargs = parse_override(args.env_kwargs, "--env-kwargs")
+def enjoy(
+    model_path: Path,
+    env_id: str = "PersistentMonitoring-v0",
+    algo: str = "compass_ppo",
+    env_kwargs: dict[str, Any] | None = None,
+    n_episodes: int = 1,
+    seed: int = 0,
+    deterministic: bool = False,
+    render_target: int | None = None,
+    output_folder: Path | None = None,
+) -> list[dict[str, float]]:
+    """Play ``n_episodes`` episodes of a model, writing a GIF and a metrics JSON each; returns the metrics.
+
+    :param model_path: the model file
+    :param env_id: the env id (its setting; a run folder's ``config.yml`` keywords go over it)
+    :param algo: the algorithm's name
+    :param env_kwargs: env keywords over the saved ones (``--env-kwargs``)
+    :param n_episodes: episodes to play
+    :param seed: seed of the first episode (episode ``i`` uses ``seed + i``)
+    :param deterministic: greedy actions instead of sampled ones
+    :param render_target: target whose GP std is drawn (None: the mean over all)
+    :param output_folder: where to write (None: ``videos/`` beside the model)
+    """
+    env_kwargs = dict(env_kwargs or {})
     reserved = sorted(set(env_kwargs) & {*ENJOY_ENV_KWARGS, "render_target"})
     if reserved:
         raise ConfigError(f"--env-kwargs: {reserved} are set by compass enjoy (the picture: --render-target)")
-    model_path = find_model(args)
     # the saved keywords, then the command line's, then the picture's (a run may have saved track_metrics, say)
-    saved = experiment_env_kwargs(model_path, args.env)
-    env_kwargs = {**saved, **env_kwargs, **ENJOY_ENV_KWARGS, "render_target": args.render_target}
-    model = algorithm(args.algo).load(model_path, device="cpu")
-    output = args.output_folder or model_path.parent / "videos"
-    env_fn = env_constructor(args.env, **env_kwargs)
+    saved = experiment_env_kwargs(model_path, env_id)
+    env_kwargs = {**saved, **env_kwargs, **ENJOY_ENV_KWARGS, "render_target": render_target}
+    env_fn = env_constructor(env_id, **env_kwargs)
+    model = algorithm(algo).load(model_path, device="cpu")
+    policy = ModelTeamPolicy(model, deterministic=deterministic)
+    output = output_folder or model_path.parent / "videos"
     results = []
-    for episode in range(args.n_episodes):
-        seed = args.seed + episode
+    for episode in range(n_episodes):
         env = env_fn()
-        observations, _ = env.reset(seed=seed)
-        frames = [env.render()]
-        team_return = 0.0
-        while env.agents:
-            observations, rewards, _, _, infos = env.step(model.act(observations, deterministic=args.deterministic))
-            team_return += next(iter(rewards.values()))
-            frames.append(env.render())
-        metrics = {"seed": seed, "team_return": team_return, **next(iter(infos.values()))["episode_metrics"]}
-        stem = output / f"{args.env}_seed{seed}"
+        frames: list[np.ndarray] = []
+        played = play_episode(env, policy, seed + episode, on_step=functools.partial(_add_frame, frames))
+        env.close()
+        metrics = {"seed": seed + episode, "team_return": played.team_return, **played.episode_metrics}
+        stem = output / f"{env_id}_seed{seed + episode}"
         write_gif(stem.with_suffix(".gif"), frames)
         write_text_atomic(stem.with_suffix(".json"), json.dumps(metrics, indent=2))
         summary = ", ".join(f"{key} {value:.3f}" for key, value in metrics.items() if key != "seed")
-        print(f"episode {episode} (seed {seed}): {summary}")
+        print(f"episode {episode} (seed {seed + episode}): {summary}")
         results.append(metrics)
-        env.close()
     print(f"GIFs and metrics written to {output}/")
     return results
+
+
+def _add_frame(frames: list[np.ndarray], env: Any) -> None:
+    frames.append(env.render())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -128,7 +166,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
-        run(args)
+        model_path = find_model(
+            args.log_folder, args.algo, args.env, args.exp_id, args.load_best, args.load_checkpoint, args.trained_agent
+        )
+        enjoy(
+            model_path, args.env, args.algo, parse_override(args.env_kwargs, "--env-kwargs"), args.n_episodes,
+            args.seed, args.deterministic, args.render_target, args.output_folder,
+        )  # fmt: skip
     except ValueError as error:  # ConfigError, the bad values the env refuses, a model the env does not fit
         raise SystemExit(f"compass enjoy: error: {error}") from None
 

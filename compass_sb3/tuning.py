@@ -7,7 +7,6 @@ zoo block, ``best_hyperparameters.yml``, keyed by the env id, together with ever
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 from pathlib import Path
@@ -17,8 +16,9 @@ import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
+from compass_sb3.experiment import Experiment, write_yaml
 from compass_sb3.files import atomic_path
-from compass_sb3.zoo import Hyperparameters, algorithm, format_policy_kwargs, parse_block
+from compass_sb3.zoo import algorithm, format_policy_kwargs, parse_block
 
 # d_model values tried, and the heads used when the block names none (CompassPolicy's default).
 D_MODEL_CHOICES = (32, 64, 128)
@@ -92,26 +92,51 @@ def write_trials_csv(path: Path, trials: list[Any]) -> None:
             writer.writerow([trial.number, trial.state.name, trial.value, *(trial.params.get(n) for n in names)])
 
 
-def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int, seed: int) -> Path:
-    """Run the study; returns the folder with ``best_hyperparameters.yml``."""
+def optimize(
+    experiment: Experiment,
+    n_trials: int = 10,
+    n_jobs: int = 1,
+    sampler: str = "tpe",
+    pruner: str = "median",
+    n_evaluations: int = 2,
+    eval_episodes: int = 5,
+    storage: str | None = None,
+    study_name: str | None = None,
+    num_cpus: int = 0,
+) -> Path:
+    """Run the study; returns the folder with ``best_hyperparameters.yml`` and ``trials.csv``.
+
+    :param experiment: the block to tune (its ``n_timesteps`` is each trial's length, its seed the study's)
+    :param n_trials: trials to run
+    :param n_jobs: trials run in parallel
+    :param sampler: Optuna sampler, "random" or "tpe"
+    :param pruner: Optuna pruner, "halving", "median" or "none"
+    :param n_evaluations: evaluations per trial (the pruning points)
+    :param eval_episodes: team episodes per evaluation
+    :param storage: Optuna storage URL, e.g. sqlite:///study.db (None: in memory)
+    :param study_name: Optuna study name
+    :param num_cpus: env worker processes of each trial
+    """
     import optuna
 
-    from compass_sb3.train import EVAL_SEED_OFFSET, build_eval_env, build_vec_env, next_experiment_folder, write_yaml
-
-    algo = algorithm(args.algo)
+    algo = algorithm(experiment.algo)
+    config = experiment.hyperparameters
+    n_timesteps, seed = experiment.n_timesteps, experiment.seed
     d_model_choices(config.algo_kwargs.get("policy_kwargs", {}))  # before any env exists
-    sampler = {"random": optuna.samplers.RandomSampler, "tpe": optuna.samplers.TPESampler}[args.sampler](seed=seed)
-    pruner = {
-        "halving": optuna.pruners.SuccessiveHalvingPruner(),
-        "median": optuna.pruners.MedianPruner(
+    samplers = {"random": optuna.samplers.RandomSampler, "tpe": optuna.samplers.TPESampler}
+    pruners = {
+        "halving": optuna.pruners.SuccessiveHalvingPruner,
+        "median": lambda: optuna.pruners.MedianPruner(
             n_startup_trials=MEDIAN_PRUNER_STARTUP_TRIALS, n_warmup_steps=MEDIAN_PRUNER_WARMUP_EVALUATIONS
         ),
-        "none": optuna.pruners.NopPruner(),
-    }[args.pruner]
+        "none": optuna.pruners.NopPruner,
+    }
+    if sampler not in samplers or pruner not in pruners:
+        raise ValueError(f"--sampler must be one of {sorted(samplers)} and --pruner one of {sorted(pruners)}")
 
     def objective(trial: Any) -> float:
-        vec_env = build_vec_env(config, config.n_envs, seed + trial.number, args.num_cpus)
-        eval_env = build_eval_env(config, seed + EVAL_SEED_OFFSET)
+        vec_env = experiment.make_vec_env(seed=seed + trial.number, num_cpus=num_cpus)
+        eval_env = experiment.make_eval_env()
         try:
             n_agents = vec_env.num_envs // config.n_envs
             sampled = sample_compass_ppo_params(trial, n_agents, config.algo_kwargs.get("policy_kwargs", {}))
@@ -119,8 +144,8 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
             trial_config = parse_block(block, config.env_id, algo, f"trial {trial.number}")
             trial.set_user_attr("block", {k: v for k, v in block.items() if k != "n_timesteps"})
             model = algo(trial_config.policy, vec_env, seed=seed + trial.number, verbose=0, **trial_config.algo_kwargs)
-            eval_freq = max(n_timesteps // args.n_evaluations // vec_env.num_envs, 1)
-            callback = TrialEvalCallback(eval_env, trial, args.eval_episodes * eval_env.num_envs, eval_freq)
+            eval_freq = max(n_timesteps // n_evaluations // vec_env.num_envs, 1)
+            callback = TrialEvalCallback(eval_env, trial, eval_episodes * eval_env.num_envs, eval_freq)
             try:
                 model.learn(n_timesteps, callback=callback)
             except (AssertionError, ValueError, FloatingPointError) as error:  # a diverged trial
@@ -135,12 +160,12 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
         return float(callback.last_mean_reward)
 
     study = optuna.create_study(
-        sampler=sampler, pruner=pruner, direction="maximize", storage=args.storage, study_name=args.study_name,
-        load_if_exists=args.storage is not None,
+        sampler=samplers[sampler](seed=seed), pruner=pruners[pruner](), direction="maximize", storage=storage,
+        study_name=study_name, load_if_exists=storage is not None,
     )  # fmt: skip
     save_path: Path | None = None
     try:
-        study.optimize(objective, n_trials=args.n_trials, n_jobs=args.n_jobs)
+        study.optimize(objective, n_trials=n_trials, n_jobs=n_jobs)
     except KeyboardInterrupt:  # as the zoo: stop the study and report the trials finished so far
         print("Interrupted: reporting the trials finished so far", file=sys.stderr)
     finally:
@@ -148,7 +173,7 @@ def optimize(args: argparse.Namespace, config: Hyperparameters, n_timesteps: int
         # env keyword) leaves none, and a study that fails later keeps the trials it finished.
         finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
         if any(trial.state in finished for trial in study.trials):
-            save_path = next_experiment_folder(args.log_folder, args.algo, args.env)
+            save_path = experiment.next_run_folder()
             save_path.mkdir(parents=True, exist_ok=True)
             write_trials_csv(save_path / "trials.csv", study.trials)
     completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]

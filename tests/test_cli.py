@@ -22,13 +22,12 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from tensorboard.plugins.hparams import plugin_data_pb2
 
 from compass_sb3 import CompassPPO, demo, make_vec_env
+from compass_sb3.callbacks import AtomicEvalCallback
 from compass_sb3.cli import main as cli_main
-from compass_sb3.enjoy import build_parser as enjoy_parser
 from compass_sb3.enjoy import find_model
 from compass_sb3.enjoy import main as enjoy_main
 from compass_sb3.process import BLAS_THREAD_VARIABLES
-from compass_sb3.registration import env_constructor
-from compass_sb3.train import AtomicEvalCallback
+from compass_sb3.registration import env_constructor, resolve_env_kwargs
 from compass_sb3.train import main as train_main
 from compass_sb3.zoo import ConfigError, load_hyperparameters, parse_block
 
@@ -95,11 +94,21 @@ def test_train_writes_the_zoo_layout(trained):
 def test_config_yml_round_trips_with_the_overrides(trained):
     saved = yaml.safe_load((experiment(trained) / TINY / "config.yml").read_text())
     block = yaml.safe_load(COMPASS_YML.read_text())[TINY]
-    assert saved == {**block, "n_epochs": 1, "learning_rate": "lin_3e-4", "env_kwargs": {"target_speed": 0.5}}
+    # every env keyword of the run, K, M, N and B among them (YAML writes tuples as lists)
+    env_kwargs = {
+        key: list(v) if isinstance(v, tuple) else v for key, v in resolve_env_kwargs(TINY, target_speed=0.5).items()
+    }
+    assert saved == {**block, "n_epochs": 1, "learning_rate": "lin_3e-4", "env_kwargs": env_kwargs}
+    assert {key: saved["env_kwargs"][key] for key in ("n_nodes", "n_agents", "n_targets", "budget")} == {
+        "n_nodes": 30,
+        "n_agents": 2,
+        "n_targets": 2,
+        "budget": 10,
+    }
     again = parse_block(saved, TINY, CompassPPO, "config.yml")
     expected = load_hyperparameters(COMPASS_YML, TINY, overrides={"n_epochs": 1, "learning_rate": "lin_3e-4"})
     assert (again.n_envs, again.n_timesteps, again.policy) == (expected.n_envs, expected.n_timesteps, expected.policy)
-    assert again.env_kwargs == {"target_speed": 0.5}
+    assert again.env_kwargs == env_kwargs
     learning_rate = again.algo_kwargs.pop("learning_rate")
     assert learning_rate(1.0) == pytest.approx(3e-4) and learning_rate(0.5) == pytest.approx(1.5e-4)
     expected.algo_kwargs.pop("learning_rate")
@@ -107,8 +116,8 @@ def test_config_yml_round_trips_with_the_overrides(trained):
 
     args = yaml.safe_load((experiment(trained) / TINY / "args.yml").read_text())
     assert args["env"] == TINY and args["n_timesteps"] == 320 and args["conf_file"] == str(COMPASS_YML)
-    assert args["hyperparams"] == ["n_epochs:1", "learning_rate:lin_3e-4"]
-    assert args["env_kwargs"] == ["target_speed:0.5"] and args["trained_agent"] is None
+    assert args["seed"] == 0 and args["hyperparams"] == {"n_epochs": 1, "learning_rate": "lin_3e-4"}
+    assert args["env_kwargs"] == {"target_speed": 0.5} and args["trained_agent"] is None
 
 
 def test_evaluations_npz_is_replaced_whole_or_not_at_all(tmp_path):
@@ -387,8 +396,13 @@ def test_counts_below_one_are_refused_by_the_parser(main, flag, capsys):
 
 def test_unknown_env_id_and_unknown_override_key(tmp_path):
     message = system_exit_message(train_args(tmp_path) + ["--env", "Nope-v0"])
-    assert message.startswith(f"compass train: error: {COMPASS_YML}: no block for env id 'Nope-v0'; blocks: [")
+    assert message.startswith("compass train: error: --env: unknown env id 'Nope-v0'; compass_sb3 registers [")
     assert TINY in message
+    message = system_exit_message(train_args(tmp_path, "--env-kwargs", "nodes:30"))
+    assert (
+        message == "compass train: error: --env-kwargs: ['nodes'] are not keywords of persistent_monitoring_v0 "
+        "(docs/environment.md)"
+    )
     message = system_exit_message(train_args(tmp_path, "-params", "n_epoch:3"))
     assert message.startswith(f"compass train: error: {COMPASS_YML}:{TINY}: unknown key(s) ['n_epoch']")
     message = system_exit_message(train_args(tmp_path, "-conf", str(tmp_path / "none.yml")))
@@ -444,16 +458,16 @@ def two_experiments(trained, tmp_path) -> Path:
 def test_enjoy_selects_the_experiment_and_model(two_experiments):
     logs = str(two_experiments / "logs")
 
-    def selected(*flags: str) -> Path:
-        return find_model(enjoy_parser().parse_args(["--env", TINY, "-f", logs, *flags]))
+    def selected(**flags) -> Path:
+        return find_model(Path(logs), "compass_ppo", TINY, **flags)
 
     assert selected() == experiment(two_experiments, 10) / f"{TINY}.zip"  # the latest, by number
-    assert selected("--exp-id", "2") == experiment(two_experiments, 2) / f"{TINY}.zip"
-    assert selected("--exp-id", "1", "--load-best") == experiment(two_experiments, 1) / "best_model.zip"
-    checkpoint = selected("--exp-id", "1", "--load-checkpoint", "160")
+    assert selected(exp_id=2) == experiment(two_experiments, 2) / f"{TINY}.zip"
+    assert selected(exp_id=1, load_best=True) == experiment(two_experiments, 1) / "best_model.zip"
+    checkpoint = selected(exp_id=1, load_checkpoint=160)
     assert checkpoint == experiment(two_experiments, 1) / "rl_model_160_steps.zip"
     with pytest.raises(ConfigError, match="no model .*_2/best_model.zip"):
-        selected("--exp-id", "2", "--load-best")
+        selected(exp_id=2, load_best=True)
 
     enjoy_main(["--env", TINY, "-f", logs, "--exp-id", "1", "--load-best", "--deterministic"])
     videos = experiment(two_experiments, 1) / "videos"  # next to the selected model

@@ -2,7 +2,8 @@
 
 import pytest
 
-from compass_sb3 import evaluation, train
+from compass_sb3 import evaluation
+from compass_sb3.experiment import Experiment
 from compass_sb3.ppo import CompassPPO
 
 pytestmark = pytest.mark.slow
@@ -10,12 +11,12 @@ pytestmark = pytest.mark.slow
 
 def test_paper_setting_trains_and_evaluates(tmp_path):
     # One learn iteration of the CPU block (K=200, M=3, N=8, 16 envs, 4800 agent steps): about half a minute.
-    folder = train.run(
-        train.build_parser().parse_args(
-            ["--env", "PersistentMonitoringCPU-v0", "-n", "4800", "-f", str(tmp_path / "logs"), "--seed", "0",
-             "--eval-freq", "-1", "--verbose", "0"]
-        )
-    )  # fmt: skip
+    from compass_sb3.training import train
+
+    experiment = Experiment.from_config(
+        env_id="PersistentMonitoringCPU-v0", seed=0, n_timesteps=4800, log_folder=tmp_path / "logs"
+    )
+    folder = train(experiment, eval_freq=-1, verbose=0)
     model_path = folder / "PersistentMonitoringCPU-v0.zip"
     assert CompassPPO.load(model_path).num_timesteps == 4800
     evaluation.main(

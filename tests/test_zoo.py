@@ -12,7 +12,7 @@ import yaml
 
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3.registration import ENV_IDS, env_constructor
-from compass_sb3.train import build_parser, build_vec_env
+from compass_sb3.train import build_parser
 from compass_sb3.train import main as train_main
 from compass_sb3.zoo import (
     ZOO_KEYS,
@@ -47,6 +47,11 @@ ABLATION_ENV_KWARGS = {"stamp_star_no_communication.yml": {"communication": "non
 CONFIG_BLOCKS = [
     (path.name, env_id) for path in sorted(CONFIGS.glob("*.yml")) for env_id in yaml.safe_load(path.read_text())
 ]
+
+
+def vec_env_of(config):
+    """One env copy of a parsed block (its id's setting and env keywords)."""
+    return make_vec_env(1, seed=0, env_fn=env_constructor(config.env_id, **config.env_kwargs))
 
 
 def write_config(tmp_path: Path, text: str, name: str = "config.yml") -> Path:
@@ -113,7 +118,7 @@ def test_ablation_files_are_compass_yml_with_their_switch(name):
 @pytest.mark.parametrize("name", sorted(ABLATIONS))
 def test_ablation_switch_reaches_the_policy(name):
     config = load_hyperparameters(CONFIGS / name, TINY)
-    model = CompassPPO(config.policy, build_vec_env(config, 1, seed=0), **config.algo_kwargs)
+    model = CompassPPO(config.policy, vec_env_of(config), **config.algo_kwargs)
     for switch, value in ABLATIONS[name].items():
         assert getattr(model.policy, switch) is value, switch
     for keyword, value in ABLATION_ENV_KWARGS.get(name, {}).items():
@@ -149,6 +154,16 @@ def test_env_constructor_applies_overrides_and_rejects_unknown_ids():
     assert (env.budget, env.target_speed, env.n_nodes, env.n_agents) == (4, 0.5, 30, 2)
     with pytest.raises(ValueError, match=r"unknown env id 'NoSuchEnv-v0'.*PersistentMonitoringTiny-v0"):
         env_constructor("NoSuchEnv-v0")
+    with pytest.raises(ValueError, match=r"^env_kwargs: \['nodes'\] are not keywords of persistent_monitoring_v0"):
+        env_constructor(TINY, nodes=30)
+
+
+def test_ids_live_in_the_projects_registry_not_gymnasiums():
+    import gymnasium
+
+    import compass_sb3.experiment  # noqa: F401  (the whole training stack, imported)
+
+    assert not set(ENV_IDS) & set(gymnasium.registry)
 
 
 # ----------------------------------------------------------------------------------------- values and schedules
@@ -159,7 +174,7 @@ def test_lin_schedules_become_linear_schedules(tmp_path):
     assert learning_rate(1.0) == pytest.approx(3e-4) and learning_rate(0.5) == pytest.approx(1.5e-4)
     assert learning_rate(0.0) == pytest.approx(0.0)
     assert clip_range(1.0) == pytest.approx(0.2) and clip_range(0.5) == pytest.approx(0.1)
-    model = CompassPPO(config.policy, build_vec_env(config, 1, seed=0), **config.algo_kwargs)
+    model = CompassPPO(config.policy, vec_env_of(config), **config.algo_kwargs)
     assert model.lr_schedule(1.0) == pytest.approx(3e-4) and model.lr_schedule(0.5) == pytest.approx(1.5e-4)
     assert model.clip_range(0.5) == pytest.approx(0.1)
 
@@ -182,7 +197,7 @@ def test_yaml_float_tags_and_policy_kwargs_names(tmp_path):
     assert config.algo_kwargs["policy_kwargs"] == dict(
         d_model=16, n_heads=2, optimizer_class=torch.optim.AdamW, optimizer_kwargs=dict(eps=1e-5)
     )
-    model = CompassPPO(config.policy, build_vec_env(config, 1, seed=0), **config.algo_kwargs)
+    model = CompassPPO(config.policy, vec_env_of(config), **config.algo_kwargs)
     assert type(model.policy.optimizer) is torch.optim.AdamW and model.policy.d_model == 16
 
 
@@ -196,7 +211,7 @@ def test_policy_kwargs_may_be_a_yaml_mapping(tmp_path):
     block = tiny_block(n_envs=1, policy_kwargs={"d_model": 16, "n_heads": 2, "presence": False})
     config = load_hyperparameters(write_config(tmp_path, yaml.safe_dump({TINY: block})), TINY)
     assert config.algo_kwargs["policy_kwargs"] == {"d_model": 16, "n_heads": 2, "presence": False}
-    model = CompassPPO(config.policy, build_vec_env(config, 1, seed=0), **config.algo_kwargs)
+    model = CompassPPO(config.policy, vec_env_of(config), **config.algo_kwargs)
     assert model.policy.d_model == 16 and model.policy.presence is False
 
 

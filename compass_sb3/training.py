@@ -1,0 +1,94 @@
+"""Train an :class:`~compass_sb3.experiment.Experiment`: the library behind ``compass train`` and the demo.
+
+::
+
+    from compass_sb3.experiment import Experiment
+    from compass_sb3.training import train
+
+    folder = train(Experiment.from_config("zoo_configs/compass.yml", "PersistentMonitoringTiny-v0", seed=0),
+                   tensorboard_log="runs", eval_freq=2_000)
+
+writes the zoo's layout to ``logs/compass_ppo/PersistentMonitoringTiny-v0_<n>/``: ``PersistentMonitoringTiny-v0.zip``
+(the final model), ``best_model.zip`` (best evaluation), ``rl_model_<steps>_steps.zip`` (checkpoints),
+``PersistentMonitoringTiny-v0/config.yml`` and ``args.yml``. Every save is atomic. Frequencies count agent steps,
+SB3's ``num_timesteps``: one team decision of M agents is M agent steps.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from compass_sb3.callbacks import close_eval_envs, make_callbacks
+from compass_sb3.experiment import Experiment
+from compass_sb3.zoo import algorithm
+
+
+def train(
+    experiment: Experiment,
+    tensorboard_log: str | None = None,
+    eval_freq: int = 25_000,
+    eval_episodes: int = 5,
+    save_freq: int = -1,
+    trained_agent: Path | None = None,
+    num_cpus: int = 0,
+    progress: bool = False,
+    verbose: int = 1,
+) -> Path:
+    """Build the env and the model, train, save; returns the run folder.
+
+    The run folder appears only once the env and the model are built, so a refused run leaves none; a run
+    interrupted (Ctrl-C) during training saves the model trained so far.
+
+    :param experiment: what to train
+    :param tensorboard_log: TensorBoard log folder (None: none)
+    :param eval_freq: evaluate every this many agent steps (<= 0: never)
+    :param eval_episodes: team episodes per evaluation
+    :param save_freq: checkpoint every this many agent steps (<= 0: never)
+    :param trained_agent: a model file to continue training (its architecture stays as trained)
+    :param num_cpus: env worker processes (0 or 1: in this process)
+    :param progress: show a progress bar
+    :param verbose: verbosity (0, 1, 2)
+    """
+    algo = algorithm(experiment.algo)
+    config = experiment.hyperparameters
+    if trained_agent is not None and not Path(trained_agent).is_file():
+        raise ValueError(f"-i: no such model file {trained_agent}")
+    vec_env = experiment.make_vec_env(num_cpus=num_cpus)
+    try:
+        if trained_agent is not None:
+            # As the zoo: the config's hyperparameters and the seed apply to the loaded model (without seed, SB3's
+            # load would reseed the env copies with the saved seed); its architecture stays as trained.
+            continued = {key: value for key, value in config.algo_kwargs.items() if key != "policy_kwargs"}
+            model = algo.load(trained_agent, env=vec_env, tensorboard_log=tensorboard_log, verbose=verbose,
+                              seed=experiment.seed, **continued)  # fmt: skip
+        else:
+            model = algo(config.policy, vec_env, tensorboard_log=tensorboard_log, seed=experiment.seed,
+                         verbose=verbose, **config.algo_kwargs)  # fmt: skip
+        save_path = experiment.next_run_folder()
+        options = dict(tensorboard_log=tensorboard_log, eval_freq=eval_freq, eval_episodes=eval_episodes,
+                       save_freq=save_freq, trained_agent=trained_agent, num_cpus=num_cpus)  # fmt: skip
+        experiment.write_record(save_path, {**options, "verbose": verbose})
+        callbacks = make_callbacks(
+            experiment, save_path, vec_env.num_envs, eval_freq, eval_episodes, save_freq, verbose
+        )
+    except BaseException:
+        vec_env.close()
+        raise
+    if verbose:
+        print(f"Saving to {save_path}")
+    start = model.num_timesteps
+    try:
+        model.learn(experiment.n_timesteps, callback=callbacks, progress_bar=progress, tb_log_name=experiment.env_id,
+                    reset_num_timesteps=trained_agent is None)  # fmt: skip
+    except KeyboardInterrupt:
+        print("Interrupted: saving the model", file=sys.stderr)
+    except BaseException:
+        if model.num_timesteps > start:  # keep what was trained; a run that failed in its set-up saves nothing
+            model.save(save_path / f"{experiment.env_id}.zip")
+        raise
+    finally:
+        vec_env.close()
+        close_eval_envs(callbacks)
+    model.save(save_path / f"{experiment.env_id}.zip")
+    return save_path

@@ -1,5 +1,6 @@
 """Packaging and code health: the wheel's layout, the public API, lint, types."""
 
+import os
 import shutil
 import subprocess
 import sys
@@ -69,3 +70,23 @@ def test_mypy_is_clean():
     command = [sys.executable, "-m", "mypy", "--config-file", str(ROOT / "setup.cfg")]
     result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_a_non_editable_install_imports_from_the_checkouts_root_and_elsewhere(tmp_path):
+    # `pip install .` (not -e), then Python started in the checkout's root: its compass_sb3/ folder shadows the
+    # installed package, and envs/ and policies/ must still be found. Started elsewhere, the installed copy is used.
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", str(ROOT), "--no-deps", "--no-build-isolation", "-q",
+                    "--target", str(target)], check=True, capture_output=True)  # fmt: skip
+    dependencies = next(p for p in map(Path, sys.path) if p.name == "site-packages" and (p / "numpy").is_dir())
+    # -S: no site module, so the editable install's import hook (a .pth file) is not loaded
+    env = {"PYTHONPATH": f"{target}{os.pathsep}{dependencies}", "PATH": os.environ.get("PATH", "")}
+    code = (
+        "import compass_sb3.policies, compass_sb3.envs.persistent_monitoring_v0 as pm; "
+        "from compass_sb3.policies import CompassPolicy; print(compass_sb3.policies.__file__, pm.__file__)"
+    )
+    for cwd, home in ((ROOT, ROOT), (tmp_path, target)):
+        result = subprocess.run([sys.executable, "-S", "-c", code], cwd=cwd, env=env, capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr
+        policies_file, env_file = map(Path, result.stdout.split())
+        assert policies_file.is_relative_to(home) and env_file.is_relative_to(home), result.stdout

@@ -3,8 +3,8 @@
 Three sections, every process held to one BLAS/OpenMP/torch thread:
 
 1. **One team decision** at K = 200, M = 3, N = 8 (env defaults otherwise, training mode ``track_metrics=False``),
-   on real observations of ``persistent_monitoring_v0`` episodes driven by the policy's own deterministic actions
-   (the env step runs outside the timed regions). Per decision it times
+   on real observations of whole ``persistent_monitoring_v0`` episodes driven by the policy's own deterministic
+   actions (the env step runs outside the timed regions). Per decision it times
 
    - ``model.act(observations)``: all M agents in one call (stacking, ``predict``, the returned dict),
    - the raw forward ``model.policy(obs_tensor)`` under ``torch.no_grad()`` on the team batch (M rows, one team:
@@ -62,6 +62,7 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 
 from compass_sb3 import make_vec_env  # noqa: E402
 from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
+from compass_sb3.episode import Observations, TeamPolicy, play_episode  # noqa: E402
 from compass_sb3.ppo import CompassPPO  # noqa: E402
 from compass_sb3.registration import PAPER_SETTING  # noqa: E402
 
@@ -91,8 +92,6 @@ BYTES_PER_MB = 2**20
 # ru_maxrss is in KiB on Linux.
 MAXRSS_BYTES = 1024
 BUFFER_ARRAYS = ("actions", "rewards", "returns", "values", "log_probs", "advantages", "episode_starts")
-
-Observations = dict[str, dict[str, np.ndarray]]
 
 
 # ------------------------------------------------------------------------------------------- one team decision
@@ -166,31 +165,49 @@ def time_forwards(model: CompassPPO, history: deque[Observations], timings: Deci
     timings.max_value_diff = max(timings.max_value_diff, float((values - forced_values).abs().max()))
 
 
+class TimedTeamPolicy(TeamPolicy):
+    """The model's deterministic team decisions, each timed (after ``WARMUP_DECISIONS`` untimed ones) with its forwards.
+
+    :param model: the model that decides
+    :param timings: where the timings go
+    """
+
+    def __init__(self, model: CompassPPO, timings: DecisionTimings) -> None:
+        self.model = model
+        self.timings = timings
+        self.done = -WARMUP_DECISIONS
+        self.history: deque[Observations] = deque(maxlen=N_AGENTS)
+
+    def reset(self, observations: Observations, seed: int | None = None) -> None:
+        """A new episode: mixed batches stay within one episode."""
+        self.history.clear()
+
+    def act(self, observations: Observations) -> dict[str, int]:
+        """Decide, timing the decision and the forwards on its batch."""
+        record = self.timings if self.done >= 0 else None
+        self.history.append(observations)
+        act_ns, actions = timed_ns(lambda: self.model.act(observations, deterministic=True))
+        time_forwards(self.model, self.history, record)
+        if record is not None:
+            record.act_ns.append(act_ns)
+        self.done += 1
+        return actions
+
+
 def benchmark_decisions(n_decisions: int) -> DecisionTimings:
-    """Time ``n_decisions`` team decisions (after ``WARMUP_DECISIONS`` untimed ones) of a freshly built model."""
+    """Time at least ``n_decisions`` team decisions (whole episodes) of a freshly built model."""
     vec_env = make_vec_env(n_envs=DECISION_MODEL_N_ENVS, env_kwargs=ENV_KWARGS, seed=TRAIN_SEED)
     model = CompassPPO("CompassPolicy", vec_env, seed=TRAIN_SEED, torch_threads=TORCH_THREADS)
     model.policy.set_training_mode(False)
     env = persistent_monitoring_v0.parallel_env(**ENV_KWARGS, track_metrics=False)
-    timings = DecisionTimings()
+    policy = TimedTeamPolicy(model, DecisionTimings())
     seed = DECISION_SEED
-    done = -WARMUP_DECISIONS
-    while done < n_decisions:
-        observations, _ = env.reset(seed=seed)
+    while policy.done < n_decisions:
+        play_episode(env, policy, seed)
         seed += 1
-        history: deque[Observations] = deque(maxlen=N_AGENTS)  # mixed batches stay within one episode
-        while env.agents and done < n_decisions:
-            record = timings if done >= 0 else None
-            history.append(observations)
-            act_ns, actions = timed_ns(lambda obs=observations: model.act(obs, deterministic=True))
-            time_forwards(model, history, record)
-            if record is not None:
-                record.act_ns.append(act_ns)
-            observations, *_ = env.step(actions)
-            done += 1
     env.close()
     vec_env.close()
-    return timings
+    return policy.timings
 
 
 def decision_table(t: DecisionTimings) -> str:
@@ -263,20 +280,31 @@ class TrainingResult:
     model: CompassPPO
 
 
-def benchmark_training(args: argparse.Namespace) -> TrainingResult:
+@dataclass(frozen=True)
+class TrainingSettings:
+    """The training section's configuration (the command line's flags)."""
+
+    n_envs: int = DEFAULT_N_ENVS
+    n_steps: int = DEFAULT_N_STEPS
+    n_epochs: int = DEFAULT_N_EPOCHS
+    batch_size: int = DEFAULT_BATCH_SIZE
+    num_cpus: int = DEFAULT_NUM_CPUS
+
+
+def benchmark_training(settings: TrainingSettings) -> TrainingResult:
     """Build the vector env and model of the chosen config and time ``TRAIN_ITERATIONS`` learn iterations."""
-    vec_env = make_vec_env(n_envs=args.n_envs, env_kwargs=ENV_KWARGS, seed=TRAIN_SEED, num_cpus=args.num_cpus)
+    vec_env = make_vec_env(n_envs=settings.n_envs, env_kwargs=ENV_KWARGS, seed=TRAIN_SEED, num_cpus=settings.num_cpus)
     model = CompassPPO(
         "CompassPolicy",
         vec_env,
-        n_steps=args.n_steps,
-        batch_size=args.batch_size,
-        n_epochs=args.n_epochs,
+        n_steps=settings.n_steps,
+        batch_size=settings.batch_size,
+        n_epochs=settings.n_epochs,
         seed=TRAIN_SEED,
         torch_threads=TORCH_THREADS,
     )
     timer = PhaseTimer()
-    steps_per_iteration = args.n_steps * model.n_envs
+    steps_per_iteration = settings.n_steps * model.n_envs
     start = time.perf_counter_ns()
     model.learn(total_timesteps=TRAIN_ITERATIONS * steps_per_iteration, callback=timer)
     end = time.perf_counter_ns()
@@ -348,14 +376,14 @@ def load_average() -> str:
     return ", ".join(f"{load:.2f}" for load in os.getloadavg())
 
 
-def header(args: argparse.Namespace) -> str:
+def header(decisions: int, settings: TrainingSettings) -> str:
     """One line with library versions, CPU and the run's settings."""
     return (
         f"torch {torch.__version__} | stable-baselines3 {stable_baselines3.__version__} | numpy {np.__version__} | "
         f"Python {platform.python_version()} | CPU: {cpu_model()} ({os.cpu_count()} logical CPUs) | "
-        f"{TORCH_THREADS} thread | K={N_NODES}, M={N_AGENTS}, N={N_TARGETS}, decisions={args.decisions}, "
-        f"n_envs={args.n_envs}, n_steps={args.n_steps}, n_epochs={args.n_epochs}, batch_size={args.batch_size}, "
-        f"num_cpus={args.num_cpus}"
+        f"{TORCH_THREADS} thread | K={N_NODES}, M={N_AGENTS}, N={N_TARGETS}, decisions={decisions}, "
+        f"n_envs={settings.n_envs}, n_steps={settings.n_steps}, n_epochs={settings.n_epochs}, "
+        f"batch_size={settings.batch_size}, num_cpus={settings.num_cpus}"
     )
 
 
@@ -382,8 +410,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     """Run the three sections and print the header and one Markdown table per section."""
     args = parse_args(argv)
+    settings = TrainingSettings(args.n_envs, args.n_steps, args.n_epochs, args.batch_size, args.num_cpus)
     torch.set_num_threads(TORCH_THREADS)
-    print(header(args))
+    print(header(args.decisions, settings))
     print(f"Load average before (1, 5, 15 min): {load_average()}")
     start = time.perf_counter()
     with threadpool_limits(limits=1):
@@ -395,7 +424,7 @@ def main(argv: list[str] | None = None) -> None:
         print(decision_table(decisions))
         print()
         print("\n".join(decision_lines(decisions)))
-        training = benchmark_training(args)
+        training = benchmark_training(settings)
     print()
     print(f"## Training throughput ({TRAIN_ITERATIONS} learn iterations)")
     print()

@@ -51,6 +51,8 @@ class Experiment:
     :param seed: the run's seed (copy ``e`` of the training env gets ``seed + e``)
     :param n_timesteps: agent steps to train
     :param log_folder: where run folders ``<algo>/<env_id>_<n>`` go
+    :param overrides: the ``hyperparams`` and ``env_kwargs`` given over the file's block (for the record)
+    :param trust_config: the config file may name any callable (it is code)
     """
 
     env_id: str
@@ -62,6 +64,7 @@ class Experiment:
     n_timesteps: int
     log_folder: Path = Path("logs")
     overrides: dict[str, Any] = field(default_factory=dict)
+    trust_config: bool = False
 
     @classmethod
     def from_config(
@@ -74,6 +77,7 @@ class Experiment:
         seed: int | None = None,
         n_timesteps: int | None = None,
         log_folder: str | Path = "logs",
+        trust_config: bool = False,
     ) -> Experiment:
         """Read the block of ``env_id`` in ``config_file`` and resolve it.
 
@@ -85,6 +89,8 @@ class Experiment:
         :param seed: the run's seed, 0 to :data:`MAX_SEED`; None draws one (and the record keeps it)
         :param n_timesteps: agent steps to train (>= 1); None takes the block's
         :param log_folder: the log folder
+        :param trust_config: let the file's ``callback``, ``env_wrapper`` and ``vec_env_wrapper`` name any callable
+            (a trusted config is code); otherwise only :data:`compass_sb3.zoo.ALLOWED_CALLABLES`
         """
         algorithm(algo)
         if env_id not in ENV_IDS:
@@ -93,7 +99,7 @@ class Experiment:
             raise ValueError(f"--seed must be an integer from 0 to {MAX_SEED}, got {seed!r}")
         if n_timesteps is not None and not (is_integer(n_timesteps) and n_timesteps >= 1):
             raise ValueError(f"-n/--n-timesteps must be an integer >= 1, got {n_timesteps!r}")
-        config = load_hyperparameters(config_file, env_id, algo, hyperparams)
+        config = load_hyperparameters(config_file, env_id, algo, hyperparams, trusted=trust_config)
         where = f"{config_file}:{env_id}"
         check_env_kwargs(config.env_kwargs, f"{where}: env_kwargs")
         check_env_kwargs(env_kwargs or {}, "--env-kwargs")
@@ -110,6 +116,7 @@ class Experiment:
             n_timesteps=int(n_timesteps) if n_timesteps is not None else config.n_timesteps,
             log_folder=Path(log_folder),
             overrides={"hyperparams": dict(hyperparams or {}), "env_kwargs": dict(env_kwargs or {})},
+            trust_config=trust_config,
         )
 
     @property
@@ -171,6 +178,7 @@ class Experiment:
             "seed": self.seed,
             "n_timesteps": self.n_timesteps,
             "log_folder": str(self.log_folder),
+            "trust_config": self.trust_config,
             **_plain(self.overrides),
             **_plain(options or {}),
         }

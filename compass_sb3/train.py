@@ -38,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help="env keywords")
     parser.add_argument("-params", "--hyperparams", nargs="+", default=None, metavar="KEY:VALUE",
                         help="override config keys (values as YAML)")  # fmt: skip
+    parser.add_argument("--trust-config", action="store_true",
+                        help="the config may name any callable in callback and the wrappers (it is code)")  # fmt: skip
     parser.add_argument("-f", "--log-folder", type=Path, default=Path("logs"), help="log folder")
     parser.add_argument("-i", "--trained-agent", type=Path, default=None, help="model .zip to continue training")
     parser.add_argument("--num-cpus", type=int, default=0, help="env worker processes (0 or 1: in this process)")
@@ -67,6 +69,7 @@ def run(argv: list[str] | None = None) -> Path:
         seed=args.seed,
         n_timesteps=args.n_timesteps,
         log_folder=args.log_folder,
+        trust_config=args.trust_config,
     )
     if args.optimize_hyperparameters:
         from compass_sb3.tuning import optimize

@@ -141,7 +141,7 @@ def optimize(
             n_agents = vec_env.num_envs // config.n_envs
             sampled = sample_compass_ppo_params(trial, n_agents, config.algo_kwargs.get("policy_kwargs", {}))
             block = {**config.raw, **sampled}
-            trial_config = parse_block(block, config.env_id, algo, f"trial {trial.number}")
+            trial_config = parse_block(block, config.env_id, algo, f"trial {trial.number}", experiment.trust_config)
             trial.set_user_attr("block", {k: v for k, v in block.items() if k != "n_timesteps"})
             model = algo(trial_config.policy, vec_env, seed=seed + trial.number, verbose=0, **trial_config.algo_kwargs)
             eval_freq = max(n_timesteps // n_evaluations // vec_env.num_envs, 1)

@@ -10,10 +10,13 @@ A file maps env ids to blocks, in the zoo's format, unchanged::
       learning_rate: lin_1e-4
       env_kwargs: {n_targets: 8}
 
-Besides the zoo's own keys (:data:`ZOO_KEYS`), every key is a keyword of the algorithm. Strings are never passed
-to ``eval``: ``policy_kwargs`` is parsed as a literal ``dict(...)`` whose values are literals or known names
-(activation and optimizer classes), and ``lin_<x>`` becomes a linear schedule. Every problem raises
-:class:`ConfigError` naming the file, the block and the key.
+Besides the zoo's own keys (:data:`ZOO_KEYS`), every key is a keyword of the algorithm. A config file is data: strings
+are never passed to ``eval``: ``policy_kwargs`` is parsed as a literal ``dict(...)`` whose values are literals or
+known names (activation and optimizer classes), and ``lin_<x>`` becomes a linear schedule; ``callback``,
+``env_wrapper`` and ``vec_env_wrapper`` name callables from an allow-list (:data:`ALLOWED_CALLABLES`), unless the
+file is trusted (``trusted=True``, ``compass train --trust-config``), when they may import and call any
+``module.attribute``: a trusted config is code. Every problem raises :class:`ConfigError` naming the file, the block
+and the key.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from typing import Any
 
 import torch
 import yaml
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import LinearSchedule
 
 from compass_sb3.ppo import CompassPPO
@@ -61,6 +65,22 @@ POLICY_KWARGS_NAMES: dict[str, Any] = {
     **{f"{prefix}{name}": getattr(torch.optim, name) for prefix in ("optim.", "th.optim.", "torch.optim.")
        for name in ("Adam", "AdamW", "SGD", "RMSprop")},
 }  # fmt: skip
+
+# What an untrusted config may name in its callable keys: the project's and SB3's callbacks, SuperSuit's reward clip
+# (the one SuperSuit wrapper that fits these Dict observations with action masks) and SB3's monitoring vec wrappers.
+ALLOWED_CALLABLES: dict[str, tuple[str, ...]] = {
+    "callback": (
+        "compass_sb3.callbacks.AtomicCheckpointCallback",
+        "stable_baselines3.common.callbacks.CheckpointCallback",
+        "stable_baselines3.common.callbacks.StopTrainingOnMaxEpisodes",
+        "stable_baselines3.common.callbacks.ProgressBarCallback",
+    ),
+    "env_wrapper": ("supersuit.clip_reward_v0",),
+    "vec_env_wrapper": (
+        "stable_baselines3.common.vec_env.VecMonitor",
+        "stable_baselines3.common.vec_env.VecCheckNan",
+    ),
+}
 
 
 class ConfigError(ValueError):
@@ -131,7 +151,11 @@ def parse_override(pairs: list[str] | None, flag: str) -> dict[str, Any]:
 
 
 def load_hyperparameters(
-    path: str | Path, env_id: str, algo: str = "compass_ppo", overrides: dict[str, Any] | None = None
+    path: str | Path,
+    env_id: str,
+    algo: str = "compass_ppo",
+    overrides: dict[str, Any] | None = None,
+    trusted: bool = False,
 ) -> Hyperparameters:
     """The block of ``env_id`` in ``path``, updated by ``overrides`` (``-params``), validated and parsed.
 
@@ -139,11 +163,13 @@ def load_hyperparameters(
     :param env_id: the env id whose block is read
     :param algo: the algorithm's name (``--algo``)
     :param overrides: keys that replace the block's
+    :param trusted: the file may name any callable (it is code); otherwise only :data:`ALLOWED_CALLABLES`
     """
     blocks = read_blocks(path)
     if env_id not in blocks:
         raise ConfigError(f"{path}: no block for env id {env_id!r}; blocks: {sorted(blocks)}")
-    return parse_block(dict(blocks[env_id]) | (overrides or {}), env_id, algorithm(algo), f"{path}:{env_id}")
+    block = dict(blocks[env_id]) | (overrides or {})
+    return parse_block(block, env_id, algorithm(algo), f"{path}:{env_id}", trusted)
 
 
 def _algo_parameters(algo: type[CompassPPO]) -> dict[str, inspect.Parameter]:
@@ -187,13 +213,16 @@ def _check_type(where: str, key: str, value: Any, parameter: inspect.Parameter) 
         raise ConfigError(f"{where}: {key} must be {names}, got {value!r}")
 
 
-def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], where: str) -> Hyperparameters:
+def parse_block(
+    block: dict[str, Any], env_id: str, algo: type[CompassPPO], where: str, trusted: bool = False
+) -> Hyperparameters:
     """Validate a block and split it into what the zoo reads and what the algorithm takes.
 
     :param block: the block's keys and values
     :param env_id: the env id it configures
     :param algo: the algorithm class its other keys go to
     :param where: ``file:block``, the prefix of every error message
+    :param trusted: callable keys may name any ``module.attribute`` (otherwise only :data:`ALLOWED_CALLABLES`)
     """
     parameters = _algo_parameters(algo)
     owned = sorted(key for key in block if key in COMMAND_LINE_KEYS)
@@ -212,8 +241,9 @@ def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], wher
     if not is_integer(n_envs) or n_envs < 1:
         raise ConfigError(f"{where}: n_envs must be an integer >= 1, got {n_envs!r}")
     n_timesteps = block["n_timesteps"]
-    if not is_real(n_timesteps) or n_timesteps < 1:
-        raise ConfigError(f"{where}: n_timesteps must be a number >= 1, got {n_timesteps!r}")
+    # YAML reads 2e6 as a float; a fractional count is a mistake, not something to round
+    if not is_real(n_timesteps) or n_timesteps < 1 or n_timesteps != int(n_timesteps):
+        raise ConfigError(f"{where}: n_timesteps must be a whole number >= 1, got {n_timesteps!r}")
     if not isinstance(block["policy"], str) or block["policy"] not in algo.policy_aliases:
         raise ConfigError(f"{where}: policy must be one of {sorted(algo.policy_aliases)}, got {block['policy']!r}")
     if block.get("normalize", False):
@@ -243,9 +273,11 @@ def parse_block(block: dict[str, Any], env_id: str, algo: type[CompassPPO], wher
         policy=block["policy"],
         env_kwargs=dict(env_kwargs),
         algo_kwargs=algo_kwargs,
-        env_wrappers=load_callables(block.get("env_wrapper"), where, "env_wrapper"),
-        vec_env_wrappers=load_callables(block.get("vec_env_wrapper"), where, "vec_env_wrapper"),
-        callbacks=[factory() for factory in load_callables(block.get("callback"), where, "callback")],
+        env_wrappers=load_callables(block.get("env_wrapper"), where, "env_wrapper", trusted),
+        vec_env_wrappers=load_callables(block.get("vec_env_wrapper"), where, "vec_env_wrapper", trusted),
+        callbacks=[
+            _built(factory, where) for factory in load_callables(block.get("callback"), where, "callback", trusted)
+        ],
         raw=dict(block),
     )
 
@@ -330,12 +362,27 @@ def _literal(node: ast.AST, where: str, text: str) -> Any:
         raise ConfigError(f"{where}: policy_kwargs may hold only literals and known names: {text!r}") from error
 
 
-def load_callables(spec: Any, where: str, key: str) -> list[Callable]:
-    """The zoo's wrapper/callback spec: a dotted path, a ``{path: kwargs}`` mapping, or a list of those."""
+def _built(factory: functools.partial, where: str) -> BaseCallback:
+    """A callback built from its factory; a failure, or something that is no SB3 callback, names the block."""
+    try:
+        callback = factory()
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"{where}: callback: {error}") from error
+    if not isinstance(callback, BaseCallback):
+        name = f"{factory.func.__module__}.{factory.func.__qualname__}"
+        raise ConfigError(f"{where}: callback: {name} returned {type(callback).__name__}, not an SB3 BaseCallback")
+    return callback
+
+
+def load_callables(spec: Any, where: str, key: str, trusted: bool = False) -> list[functools.partial]:
+    """The zoo's wrapper/callback spec: a dotted path, a ``{path: kwargs}`` mapping, or a list of those.
+
+    Nothing is imported before every name is checked against :data:`ALLOWED_CALLABLES` (unless ``trusted``).
+    """
     if spec is None:
         return []
     items = spec if isinstance(spec, list) else [spec]
-    loaded: list[Callable] = []
+    loaded: list[functools.partial] = []
     for item in items:
         if isinstance(item, dict) and len(item) != 1:
             raise ConfigError(
@@ -344,6 +391,13 @@ def load_callables(spec: Any, where: str, key: str) -> list[Callable]:
         path, kwargs = next(iter(item.items())) if isinstance(item, dict) else (item, {})
         if not isinstance(path, str) or "." not in path:
             raise ConfigError(f"{where}: {key} must name module.attribute, got {item!r}")
+        if not trusted and path not in ALLOWED_CALLABLES[key]:
+            raise ConfigError(
+                f"{where}: {key}: {path!r} is not allowed in an untrusted config; allowed: "
+                f"{list(ALLOWED_CALLABLES[key])} (pass --trust-config to run any callable: a trusted config is code)"
+            )
+        if not isinstance(kwargs or {}, dict):
+            raise ConfigError(f"{where}: {key}: the keywords of {path!r} must be a mapping, got {kwargs!r}")
         module_name, _, attribute = path.rpartition(".")
         try:
             target = getattr(importlib.import_module(module_name), attribute)

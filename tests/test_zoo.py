@@ -397,3 +397,48 @@ def test_a_failed_save_keeps_the_previous_file(tmp_path, tiny_model, monkeypatch
     assert [p.name for p in tmp_path.iterdir()] == ["model.zip"]  # no temporary file left
     monkeypatch.undo()
     assert CompassPPO.load(path).num_timesteps == 123
+
+
+# ----------------------------------------------------------------------------------------- configs are data
+def test_an_untrusted_config_cannot_run_code(tmp_path):
+    marker = tmp_path / "PWNED"
+    block = tiny_block(callback=[{"subprocess.getoutput": {"cmd": f"touch {marker}"}}])
+    path = write_config(tmp_path, yaml.safe_dump({TINY: block}))
+    with pytest.raises(ConfigError) as error:
+        load_hyperparameters(path, TINY)
+    assert not marker.exists()
+    assert str(error.value).startswith(
+        f"{path}:{TINY}: callback: 'subprocess.getoutput' is not allowed in an untrusted"
+    )
+    assert "--trust-config" in str(error.value)
+    for key in ("env_wrapper", "vec_env_wrapper"):
+        path = write_config(tmp_path, yaml.safe_dump({TINY: tiny_block(**{key: "builtins.print"})}))
+        with pytest.raises(ConfigError, match=rf"^{path}:{TINY}: {key}: 'builtins.print' is not allowed"):
+            load_hyperparameters(path, TINY)
+    # the command line refuses it before any output, and runs it only when told the file is trusted
+    path = write_config(tmp_path, yaml.safe_dump({TINY: block}))
+    argv = ["--env", TINY, "-conf", str(path), "-f", str(tmp_path / "logs"), "--verbose", "0", "--eval-freq", "-1"]
+    with pytest.raises(SystemExit, match="is not allowed in an untrusted config"):
+        train_main(argv)
+    assert not marker.exists() and not (tmp_path / "logs").exists()
+    with pytest.raises(SystemExit, match="callback"):  # getoutput's result is no callback: SB3 refuses it
+        train_main([*argv, "--trust-config", "-n", "40"])
+    assert marker.exists()
+
+
+def test_allowed_callables_load_from_an_untrusted_config(tmp_path):
+    block = tiny_block(
+        n_envs=1,
+        callback=[{"stable_baselines3.common.callbacks.StopTrainingOnMaxEpisodes": {"max_episodes": 1}}],
+        env_wrapper=[{"supersuit.clip_reward_v0": {"lower_bound": -1, "upper_bound": 1}}],
+        vec_env_wrapper="stable_baselines3.common.vec_env.VecCheckNan",
+    )
+    config = load_hyperparameters(write_config(tmp_path, yaml.safe_dump({TINY: block})), TINY)
+    assert type(config.callbacks[0]).__name__ == "StopTrainingOnMaxEpisodes"
+    assert len(config.env_wrappers) == 1 and len(config.vec_env_wrappers) == 1
+
+
+def test_a_fractional_step_count_is_refused(tmp_path):
+    path = write_config(tmp_path, yaml.safe_dump({TINY: tiny_block(n_timesteps=160.7)}))
+    with pytest.raises(ConfigError, match=r"n_timesteps must be a whole number >= 1, got 160.7"):
+        load_hyperparameters(path, TINY)

@@ -1,0 +1,147 @@
+"""Model files from others: checked before loading, no pickled code of theirs runs, the shipped ones are as listed."""
+
+import base64
+import json
+import pickle
+import shutil
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from compass_sb3 import CompassPPO
+from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.manifest import MODELS_DIR, shipped_model
+from compass_sb3.model_files import load_model, model_sha256, rebuilt_entries
+
+SHIPPED = shipped_model("compass")
+
+
+class TouchFile:
+    """A pickle that creates a file when unpickled: what a crafted ``:serialized:`` entry can do."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
+
+
+def rewrite_data(source: Path, target: Path, change) -> Path:
+    """A copy of a model file whose ``data`` JSON is passed through ``change``."""
+    with zipfile.ZipFile(source) as archive, zipfile.ZipFile(target, "w") as out:
+        for name in archive.namelist():
+            content = archive.read(name)
+            if name == "data":
+                data = json.loads(content)
+                change(data)
+                content = json.dumps(data).encode()
+            out.writestr(name, content)
+    return target
+
+
+def crafted(source: Path, target: Path, key: str, marker: Path) -> Path:
+    payload = base64.b64encode(pickle.dumps(TouchFile(marker))).decode()
+
+    def change(data):
+        data[key] = {":type:": "<class 'object'>", ":serialized:": payload}
+
+    return rewrite_data(source, target, change)
+
+
+def test_the_crafted_file_would_run_code_under_a_plain_sb3_load(tmp_path):
+    # the threat is real: SB3's own load unpickles the entry (this is why load_model exists)
+    marker = tmp_path / "PWNED"
+    path = crafted(SHIPPED, tmp_path / "crafted.zip", "something_extra", marker)
+    CompassPPO.load(path, device="cpu")
+    assert marker.exists()
+
+
+@pytest.mark.parametrize("key", ["something_extra", "observation_space", "policy_class"])
+def test_a_crafted_serialized_entry_is_refused_without_running(tmp_path, key):
+    marker = tmp_path / "PWNED"
+    path = crafted(SHIPPED, tmp_path / "crafted.zip", key, marker)
+    with pytest.raises(ValueError, match=rf"data entry '{key}'"):
+        load_model(path)
+    assert not marker.exists()
+
+
+def test_the_shipped_model_loads_as_sb3_loads_it():
+    safe, plain = load_model(SHIPPED), CompassPPO.load(SHIPPED, device="cpu")
+    assert safe.observation_space == plain.observation_space and safe.action_space == plain.action_space
+    assert type(safe.policy) is type(plain.policy) and type(safe.rollout_buffer) is type(plain.rollout_buffer)
+    for progress in (1.0, 0.5, 0.0):
+        assert safe.lr_schedule(progress) == pytest.approx(plain.lr_schedule(progress))
+        assert safe.clip_range(progress) == pytest.approx(plain.clip_range(progress))
+    assert safe.schedule == plain.schedule and safe.ep_info_buffer.maxlen == plain.ep_info_buffer.maxlen
+    for (name, a), (_, b) in zip(safe.policy.state_dict().items(), plain.policy.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    env = persistent_monitoring_v0.parallel_env(n_nodes=200, n_agents=3, n_targets=8, info_gain_at="targets")
+    observations, _ = env.reset(seed=0)
+    assert safe.act(observations) == plain.act(observations)
+
+
+def test_every_pickled_entry_of_every_shipped_model_is_rebuilt():
+    for path in sorted(MODELS_DIR.glob("*.zip")):
+        assert rebuilt_entries(path), path
+
+
+def test_a_linear_schedule_from_a_lin_config_is_rebuilt(tmp_path):
+    from stable_baselines3.common.utils import LinearSchedule
+
+    from compass_sb3 import make_vec_env
+
+    vec_env = make_vec_env(1, dict(n_nodes=20, k_neighbors=4, n_agents=2, n_targets=1, budget=4), seed=0)
+    model = CompassPPO("CompassPolicy", vec_env, n_steps=4, batch_size=8, learning_rate=LinearSchedule(3e-4, 0, 1),
+                       clip_range=LinearSchedule(0.2, 0, 1), policy_kwargs=dict(d_model=16, n_heads=2))  # fmt: skip
+    model.save(tmp_path / "lin.zip")
+    loaded = load_model(tmp_path / "lin.zip")
+    for progress in (1.0, 0.25):
+        assert loaded.lr_schedule(progress) == pytest.approx(model.lr_schedule(progress))
+        assert loaded.clip_range(progress) == pytest.approx(model.clip_range(progress))
+
+
+def test_a_tampered_shipped_model_is_refused(tmp_path, monkeypatch):
+    import compass_sb3.manifest as manifest
+    import compass_sb3.model_files as model_files
+
+    folder = tmp_path / "models"
+    folder.mkdir()
+    shutil.copy(MODELS_DIR / "manifest.json", folder / "manifest.json")
+    shutil.copy(SHIPPED, folder / SHIPPED.name)
+    monkeypatch.setattr(manifest, "MODELS_DIR", folder)
+    monkeypatch.setattr(model_files, "MODELS_DIR", folder)
+    load_model(folder / SHIPPED.name)  # as listed
+    with open(folder / SHIPPED.name, "ab") as stream:
+        stream.write(b"\0")
+    with pytest.raises(ValueError, match="the manifest says"):
+        load_model(folder / SHIPPED.name)
+    shutil.copy(SHIPPED, folder / "unlisted.zip")
+    with pytest.raises(ValueError, match="does not list"):
+        load_model(folder / "unlisted.zip")
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [(b"not a zip", "not a zip archive"), (None, "no 'data' entry"), (b"{]", "not JSON")],
+    ids=["not-zip", "no-data", "bad-json"],
+)
+def test_files_that_are_no_models_get_one_line(tmp_path, content, match):
+    path = tmp_path / "model.zip"
+    if content == b"not a zip":
+        path.write_bytes(content)
+    else:
+        with zipfile.ZipFile(path, "w") as archive:
+            archive.writestr("other" if content is None else "data", content or b"")
+    with pytest.raises(ValueError, match=match):
+        load_model(path)
+    with pytest.raises(ValueError, match="no such model file"):
+        load_model(tmp_path / "missing.zip")
+
+
+def test_model_sha256_is_the_manifests():
+    entry = json.loads((MODELS_DIR / "manifest.json").read_text())[0]
+    assert model_sha256(MODELS_DIR / entry["file"]) == entry["sha256"]
+    assert np.all([len(model_sha256(SHIPPED)) == 64])

@@ -28,6 +28,7 @@ from compass_sb3.arguments import positive_int
 from compass_sb3.episode import ModelTeamPolicy, play_episode
 from compass_sb3.experiment import run_folders
 from compass_sb3.files import atomic_path, write_text_atomic
+from compass_sb3.model_files import load_model, model_sha256
 from compass_sb3.registration import env_constructor
 from compass_sb3.zoo import ConfigError, algorithm, parse_override
 
@@ -121,7 +122,9 @@ def enjoy(
     saved = experiment_env_kwargs(model_path, env_id)
     env_kwargs = {**saved, **env_kwargs, **ENJOY_ENV_KWARGS, "render_target": render_target}
     env_fn = env_constructor(env_id, **env_kwargs)
-    model = algorithm(algo).load(model_path, device="cpu")
+    algorithm(algo)
+    model = load_model(model_path)
+    print(f"model {model_path} sha256 {model_sha256(model_path)}")
     policy = ModelTeamPolicy(model, deterministic=deterministic)
     output = output_folder or model_path.parent / "videos"
     results = []

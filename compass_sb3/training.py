@@ -3,6 +3,7 @@
 ::
 
     from compass_sb3.experiment import Experiment
+from compass_sb3.model_files import load_model
     from compass_sb3.training import train
 
     folder = train(Experiment.from_config("zoo_configs/compass.yml", "PersistentMonitoringTiny-v0", seed=0),
@@ -21,6 +22,7 @@ from pathlib import Path
 
 from compass_sb3.callbacks import close_eval_envs, make_callbacks
 from compass_sb3.experiment import Experiment
+from compass_sb3.model_files import load_model
 from compass_sb3.zoo import algorithm
 
 
@@ -45,7 +47,8 @@ def train(
     :param eval_freq: evaluate every this many agent steps (<= 0: never)
     :param eval_episodes: team episodes per evaluation
     :param save_freq: checkpoint every this many agent steps (<= 0: never)
-    :param trained_agent: a model file to continue training (its architecture stays as trained)
+    :param trained_agent: a model file to continue training (its architecture stays as trained; checked and loaded
+        by :func:`compass_sb3.model_files.load_model`, which runs no pickled code of the file)
     :param num_cpus: env worker processes (0 or 1: in this process)
     :param progress: show a progress bar
     :param verbose: verbosity (0, 1, 2)
@@ -60,8 +63,8 @@ def train(
             # As the zoo: the config's hyperparameters and the seed apply to the loaded model (without seed, SB3's
             # load would reseed the env copies with the saved seed); its architecture stays as trained.
             continued = {key: value for key, value in config.algo_kwargs.items() if key != "policy_kwargs"}
-            model = algo.load(trained_agent, env=vec_env, tensorboard_log=tensorboard_log, verbose=verbose,
-                              seed=experiment.seed, **continued)  # fmt: skip
+            model = load_model(trained_agent, env=vec_env, tensorboard_log=tensorboard_log, verbose=verbose,
+                               seed=experiment.seed, **continued)  # fmt: skip
         else:
             model = algo(config.policy, vec_env, tensorboard_log=tensorboard_log, seed=experiment.seed,
                          verbose=verbose, **config.algo_kwargs)  # fmt: skip

@@ -5,11 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, cast
 
+import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
-from stable_baselines3.common.logger import HParam, Image
+from stable_baselines3.common.logger import HParam, Image, TensorBoardOutputFormat
 
 from compass_sb3.episode import ModelTeamPolicy, play_episode
-from compass_sb3.experiment import IMAGE_SEED_OFFSET, Experiment
+from compass_sb3.experiment import IMAGE_SEED_OFFSET, Experiment, write_yaml
 from compass_sb3.files import atomic_path
 from compass_sb3.ppo import CompassPPO
 
@@ -79,6 +80,38 @@ class HParamsCallback(BaseCallback):
         return True
 
 
+class TensorBoardRunRecord(BaseCallback):
+    """At the start of training: where the TensorBoard events go, printed and kept in the run's ``args.yml``
+    (``tensorboard_run``: the folder's name under ``-tb``), so that ``-i`` of this run's model continues that folder.
+
+    :param args_file: the run's ``args.yml``
+    """
+
+    def __init__(self, args_file: Path, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.args_file = args_file
+
+    def _on_training_start(self) -> None:
+        folders = [f.writer.log_dir for f in self.logger.output_formats if isinstance(f, TensorBoardOutputFormat)]
+        if not folders:
+            return
+        if self.verbose:
+            print(f"TensorBoard events in {folders[0]}")
+        arguments = yaml.safe_load(self.args_file.read_text()) or {}
+        write_yaml(self.args_file, {**arguments, "tensorboard_run": Path(folders[0]).name})
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def tensorboard_run_of(model_path: Path, env_id: str) -> str | None:
+    """The TensorBoard folder name the run of ``model_path`` wrote to (None if not recorded)."""
+    args_file = model_path.parent / env_id / "args.yml"
+    if not args_file.is_file():
+        return None
+    return (yaml.safe_load(args_file.read_text()) or {}).get("tensorboard_run")
+
+
 def make_callbacks(
     experiment: Experiment,
     save_path: Path,
@@ -99,7 +132,11 @@ def make_callbacks(
     :param verbose: verbosity of the evaluation
     """
     config = experiment.hyperparameters
-    callbacks: list[BaseCallback] = [HParamsCallback({"env_id": experiment.env_id, **config.raw}), *config.callbacks]
+    callbacks: list[BaseCallback] = [
+        HParamsCallback({"env_id": experiment.env_id, **config.raw}),
+        TensorBoardRunRecord(save_path / experiment.env_id / "args.yml", verbose),
+        *config.callbacks,
+    ]
     if save_freq > 0:
         callbacks.append(AtomicCheckpointCallback(save_freq, save_path, num_envs))
     if eval_freq > 0:

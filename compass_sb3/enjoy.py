@@ -60,6 +60,8 @@ def find_model(
         if not trained_agent.is_file():
             raise ConfigError(f"-i: no such model file {trained_agent}")
         return trained_agent
+    if log_folder.exists() and not log_folder.is_dir():
+        raise ConfigError(f"-f/--log-folder: {log_folder} is a file, not a folder")
     root = log_folder / algo
     runs = run_folders(log_folder, algo, env_id)
     if not runs:
@@ -114,6 +116,8 @@ def enjoy(
     :param render_target: target whose GP std is drawn (None: the mean over all)
     :param output_folder: where to write (None: ``videos/`` beside the model)
     """
+    if output_folder is not None and output_folder.exists() and not output_folder.is_dir():
+        raise ConfigError(f"-o/--output-folder: {output_folder} is a file, not a folder")
     env_kwargs = dict(env_kwargs or {})
     reserved = sorted(set(env_kwargs) & {*ENJOY_ENV_KWARGS, "render_target"})
     if reserved:

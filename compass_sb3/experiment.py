@@ -99,6 +99,8 @@ class Experiment:
             raise ValueError(f"--seed must be an integer from 0 to {MAX_SEED}, got {seed!r}")
         if n_timesteps is not None and not (is_integer(n_timesteps) and n_timesteps >= 1):
             raise ValueError(f"-n/--n-timesteps must be an integer >= 1, got {n_timesteps!r}")
+        if Path(log_folder).exists() and not Path(log_folder).is_dir():
+            raise ValueError(f"-f/--log-folder: {log_folder} is a file, not a folder")
         config = load_hyperparameters(config_file, env_id, algo, hyperparams, trusted=trust_config)
         where = f"{config_file}:{env_id}"
         check_env_kwargs(config.env_kwargs, f"{where}: env_kwargs")

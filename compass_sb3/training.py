@@ -20,7 +20,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from compass_sb3.callbacks import close_eval_envs, make_callbacks
+from stable_baselines3.common.logger import configure
+
+from compass_sb3.callbacks import close_eval_envs, make_callbacks, tensorboard_run_of
 from compass_sb3.experiment import Experiment
 from compass_sb3.model_files import load_model
 from compass_sb3.zoo import algorithm
@@ -65,6 +67,11 @@ def train(
             continued = {key: value for key, value in config.algo_kwargs.items() if key != "policy_kwargs"}
             model = load_model(trained_agent, env=vec_env, tensorboard_log=tensorboard_log, verbose=verbose,
                                seed=experiment.seed, **continued)  # fmt: skip
+            # the events go on in the resumed run's own TensorBoard folder (SB3 alone would pick the newest one)
+            resumed = tensorboard_run_of(Path(trained_agent), experiment.env_id)
+            if tensorboard_log and resumed and (Path(tensorboard_log) / resumed).is_dir():
+                outputs = ["stdout", "tensorboard"] if verbose else ["tensorboard"]
+                model.set_logger(configure(str(Path(tensorboard_log) / resumed), outputs))
         else:
             model = algo(config.policy, vec_env, tensorboard_log=tensorboard_log, seed=experiment.seed,
                          verbose=verbose, **config.algo_kwargs)  # fmt: skip

@@ -202,6 +202,21 @@ def test_continuing_with_i_adds_steps_and_extends_the_tensorboard_run(trained, t
     assert steps[:2] == [160, 320] and steps[2:] and min(steps[2:]) > 320 and max(steps) == model.num_timesteps
 
 
+def test_continuing_an_older_run_writes_to_its_own_tensorboard_folder(trained, tmp_path):
+    shutil.copytree(trained, tmp_path, dirs_exist_ok=True)
+    runs = tmp_path / "runs"
+    train_main(train_args(tmp_path, "-tb", str(runs), "--eval-freq", "-1", n=160))  # a newer run: _2 and runs/_2
+    assert yaml.safe_load((experiment(tmp_path, 2) / TINY / "args.yml").read_text())["tensorboard_run"] == f"{TINY}_2"
+    newer = sorted(event.step for event in events(runs / f"{TINY}_2").Scalars("compass/team_return"))
+    train_main(train_args(tmp_path, "-i", str(experiment(tmp_path) / f"{TINY}.zip"), "-tb", str(runs),
+                          "--eval-freq", "-1", n=160))  # fmt: skip
+    assert sorted(p.name for p in runs.iterdir()) == [f"{TINY}_1", f"{TINY}_2"]
+    assert sorted(event.step for event in events(runs / f"{TINY}_2").Scalars("compass/team_return")) == newer
+    steps = [event.step for event in events(runs / f"{TINY}_1").Scalars("compass/team_return")]
+    assert max(steps) > 320  # run 1's curve goes on
+    assert yaml.safe_load((experiment(tmp_path, 3) / TINY / "args.yml").read_text())["tensorboard_run"] == f"{TINY}_1"
+
+
 def test_continuing_applies_params_overrides_and_the_new_seed(trained, tmp_path):
     first = experiment(trained) / f"{TINY}.zip"
     extra = ("-i", str(first), "--eval-freq", "-1", "-params", "n_epochs:3", "--seed", "7")
@@ -407,6 +422,17 @@ def test_unknown_env_id_and_unknown_override_key(tmp_path):
     assert message.startswith(f"compass train: error: {COMPASS_YML}:{TINY}: unknown key(s) ['n_epoch']")
     message = system_exit_message(train_args(tmp_path, "-conf", str(tmp_path / "none.yml")))
     assert message == f"compass train: error: {tmp_path / 'none.yml'}: no such hyperparameter file"
+
+
+def test_folders_that_are_files_are_named(trained, tmp_path):
+    (tmp_path / "file").write_text("")
+    message = system_exit_message(train_args(tmp_path, "-f", str(tmp_path / "file")))
+    assert message == f"compass train: error: -f/--log-folder: {tmp_path / 'file'} is a file, not a folder"
+    message = system_exit_message(["--env", TINY, "-f", str(tmp_path / "file")], enjoy_main)
+    assert message == f"compass enjoy: error: -f/--log-folder: {tmp_path / 'file'} is a file, not a folder"
+    logs = str(trained / "logs")
+    message = system_exit_message(["--env", TINY, "-f", logs, "-o", str(tmp_path / "file")], enjoy_main)
+    assert message == f"compass enjoy: error: -o/--output-folder: {tmp_path / 'file'} is a file, not a folder"
 
 
 def test_i_with_a_missing_model_is_refused(tmp_path):

@@ -1,4 +1,4 @@
-"""The ``compass`` command: ``compass train``, ``compass enjoy``, ``compass eval``, ``compass demo``."""
+"""The ``compass`` command: ``compass train``, ``enjoy``, ``eval``, ``demo`` and ``export``."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ COMMANDS = {
     "enjoy": "compass_sb3.enjoy",
     "eval": "compass_sb3.evaluation",
     "demo": "compass_sb3.demo",
+    "export": "compass_sb3.export",
 }
 
 

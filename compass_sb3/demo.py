@@ -49,7 +49,10 @@ def evaluate(model: Path, setting: dict[str, Any], runs: int, out: Path) -> str:
         progress=False,
         out=out,
     )
-    failures = run_evaluation(plan)
+    try:
+        failures = run_evaluation(plan)
+    except ValueError as error:  # a check before any run (a model file that is refused, say)
+        raise SystemExit(f"compass demo: error: {error}") from None
     if failures:
         raise SystemExit(f"compass demo: {failures} evaluation run(s) failed; see {out / 'errors.csv'}")
     return (out / "table1.md").read_text()

@@ -25,12 +25,13 @@ import numpy as np
 import yaml
 
 from compass_sb3.arguments import positive_int
+from compass_sb3.config_files import ConfigError, parse_override
 from compass_sb3.episode import ModelTeamPolicy, play_episode
 from compass_sb3.experiment import run_folders
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.model_files import load_model, model_sha256
 from compass_sb3.registration import env_constructor
-from compass_sb3.zoo import ConfigError, algorithm, parse_override
+from compass_sb3.zoo import algorithm
 
 GIF_FRAME_MS = 250
 # Env keywords that the GIF and the metrics need; --render-target sets the third that --env-kwargs may not.

@@ -16,9 +16,9 @@ import argparse
 from pathlib import Path
 
 from compass_sb3.arguments import positive_int
+from compass_sb3.config_files import parse_override
 from compass_sb3.experiment import DEFAULT_CONFIG, Experiment
 from compass_sb3.process import keep_freed_memory, limit_blas_threads
-from compass_sb3.zoo import parse_override
 
 
 def build_parser() -> argparse.ArgumentParser:

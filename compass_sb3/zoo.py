@@ -31,10 +31,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import LinearSchedule
 
+from compass_sb3.config_files import ConfigError, read_blocks
 from compass_sb3.ppo import CompassPPO
 from compass_sb3.validation import is_integer, is_real
 
@@ -83,10 +83,6 @@ ALLOWED_CALLABLES: dict[str, tuple[str, ...]] = {
 }
 
 
-class ConfigError(ValueError):
-    """A problem in a hyperparameter file or in command-line overrides."""
-
-
 @dataclass
 class Hyperparameters:
     """One parsed config block.
@@ -120,34 +116,6 @@ def algorithm(name: str) -> type[CompassPPO]:
     if name not in ALGOS:
         raise ConfigError(f"unknown --algo {name!r}; available: {sorted(ALGOS)}")
     return ALGOS[name]
-
-
-def read_blocks(path: str | Path) -> dict[str, Any]:
-    """All blocks of a YAML file (``yaml.safe_load``: no tags that build objects)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such hyperparameter file")
-    try:
-        blocks = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {error}") from error
-    if not isinstance(blocks, dict) or not all(isinstance(block, dict) for block in blocks.values()):
-        raise ConfigError(f"{path}: must map env ids to blocks of hyperparameters")
-    return blocks
-
-
-def parse_override(pairs: list[str] | None, flag: str) -> dict[str, Any]:
-    """``k:v`` pairs of ``--env-kwargs``/``-params``; values are read as YAML scalars or flow collections."""
-    parsed: dict[str, Any] = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition(":")
-        if not sep or not key:
-            raise ConfigError(f"{flag}: expected key:value, got {pair!r}")
-        try:
-            parsed[key] = yaml.safe_load(value)
-        except yaml.YAMLError as error:
-            raise ConfigError(f"{flag}: value of {key!r} is not valid YAML: {error}") from error
-    return parsed
 
 
 def load_hyperparameters(

@@ -1,12 +1,15 @@
-"""``compass eval``: determinism, common random numbers, workers, resuming, failed runs, bad input, tables, figures."""
+"""``compass eval`` end to end: determinism, common random numbers, executors, resuming, failed runs, bad input,
+tables and figures of real runs."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import csv
 import hashlib
 import io
 import json
+import multiprocessing
 import os
 import re
 import shutil
@@ -24,6 +27,7 @@ from PIL import Image
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3 import evaluation as ev
 from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.evaluation.cli import plan_from_argv
 from compass_sb3.process import BLAS_THREAD_VARIABLES
 
 TRAIN_ENV = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=5)
@@ -50,6 +54,11 @@ def evaluate(out: Path, *extra: str, methods=METHODS, models=None, workers: int 
     with contextlib.redirect_stdout(printed):
         ev.main(argv)
     return printed.getvalue()
+
+
+def plan_of(argv: list[str]) -> ev.EvaluationPlan:
+    """The plan ``compass eval`` builds from ``argv``."""
+    return plan_from_argv(argv)
 
 
 def raw_rows(path: Path) -> list[dict[str, str]]:
@@ -151,6 +160,30 @@ def test_two_workers_give_the_same_rows_as_one(reference, two_workers):
     assert sorted(map(str, without_timing(rows))) == sorted(map(str, without_timing(heuristic_rows)))
 
 
+def spawned_pool() -> concurrent.futures.Executor:
+    return concurrent.futures.ProcessPoolExecutor(2, multiprocessing.get_context("spawn"))
+
+
+@pytest.mark.parametrize(
+    "make_executor",
+    [lambda: concurrent.futures.ThreadPoolExecutor(1), spawned_pool],
+    ids=["one-thread", "two-spawned-processes"],
+)
+def test_an_executor_given_plays_the_same_runs_as_the_default_pool(make_executor, reference, models, tmp_path):
+    """run_evaluation through another Executor (a Ray backend's, say): the same rows, records and reports."""
+    out, _ = reference
+    argv = ["--methods", *METHODS, *GRID, "--out", str(tmp_path), "--no-progress"]
+    plan = plan_of([*argv, "--models", *(f"{method}={path}" for method, path in models.items())])
+    with contextlib.redirect_stdout(io.StringIO()), make_executor() as executor:
+        assert ev.run_evaluation(plan, executor) == 0
+        assert executor.submit(sum, [1, 2]).result() == 3  # left open: it is its owner's to shut down
+    assert sorted(map(str, without_timing(raw_rows(tmp_path / "runs.csv")))) == sorted(
+        map(str, without_timing(raw_rows(out / "runs.csv")))
+    )
+    for name in (ev.FOLDER_RECORD, "table2.md", "comparison.md"):  # (table1.md shows the wall-clock times)
+        assert (tmp_path / name).read_text() == (out / name).read_text(), name
+
+
 def test_evaluation_workers_run_one_blas_thread():
     import concurrent.futures
     import importlib
@@ -188,9 +221,9 @@ def test_a_resumed_learned_run_matches_the_uninterrupted_one(reference, models, 
         writer = csv.DictWriter(stream, fieldnames=ev.RESULT_COLUMNS)
         writer.writeheader()
         writer.writerows(row for row in rows if row is not missing)
-    argv = ["--methods", *METHODS, *GRID, "--out", str(tmp_path)]
-    specs = ev.plan_runs(ev.build_parser().parse_args(argv), METHODS)
-    assert ev.run_all(specs, models, tmp_path, workers=1, progress=False) == 0
+    specs = ev.plan_runs(plan_of(["--methods", *METHODS, *GRID, "--out", str(tmp_path)]), METHODS)
+    with ev.worker_pool(1) as pool:
+        assert ev.run_all(specs, models, tmp_path, pool) == 0
     (resumed,) = [row for row in raw_rows(tmp_path / "runs.csv") if key(row) == key(missing)]
     assert without_timing([resumed]) == without_timing([missing])
 
@@ -254,8 +287,7 @@ def test_a_line_cut_short_is_ignored(reference, tmp_path):
 
 
 def _small_plan(out: Path) -> list[ev.RunSpec]:
-    args = ev.build_parser().parse_args(["--methods", "random", *SMALL, "--runs", "3", "--out", str(out)])
-    return ev.plan_runs(args, ["random"])
+    return ev.plan_runs(plan_of(["--methods", "random", *SMALL, "--runs", "3", "--out", str(out)]), ["random"])
 
 
 def test_resuming_after_a_crash_mid_write_keeps_every_run(tmp_path):
@@ -267,7 +299,8 @@ def test_resuming_after_a_crash_mid_write_keeps_every_run(tmp_path):
     csv.DictWriter(full, fieldnames=ev.RESULT_COLUMNS).writerow({c: rows[1][c] for c in ev.RESULT_COLUMNS})
     with (tmp_path / "runs.csv").open("a", newline="") as stream:
         stream.write(full.getvalue()[:50])  # killed while writing run 1
-    assert ev.run_all(specs, {}, tmp_path, workers=1, progress=False) == 0
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        assert ev.run_all(specs, {}, tmp_path, pool) == 0
     results = ev.read_results(tmp_path / "runs.csv")
     assert sorted(row["run"] for row in results) == [0, 1, 2]
 
@@ -290,17 +323,17 @@ def test_a_failed_run_does_not_lose_the_others(tmp_path):
     specs = [good[0], bad[0], bad[1], good[1]]
     models = {"compass": str(tmp_path / "missing.zip")}
     printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        assert ev.run_all(specs, models, tmp_path, workers=1, progress=False) == 2
+    with contextlib.redirect_stdout(printed), ev.worker_pool(1) as pool:
+        assert ev.run_all(specs, models, tmp_path, pool) == 2
     assert sorted(key(row) for row in raw_rows(tmp_path / "runs.csv")) == sorted(map(key, map(vars, good)))
     errors = raw_rows(tmp_path / "errors.csv")
     assert sorted(key(row) for row in errors) == sorted(map(key, map(vars, bad)))
     by_method = {row["method"]: row["error"] for row in errors}
     assert "n_agents" in by_method["auction"]
-    assert "FileNotFoundError" in by_method["compass"]  # (repr only: the path is not named)
+    assert "no such model file" in by_method["compass"]
     # A rerun retries only the failed runs.
-    with contextlib.redirect_stdout(printed):
-        assert ev.run_all(specs, models, tmp_path, workers=1, progress=False) == 2
+    with contextlib.redirect_stdout(printed), ev.worker_pool(1) as pool:
+        assert ev.run_all(specs, models, tmp_path, pool) == 2
     assert "2 of 4 runs already" in printed.getvalue() and "running 2" in printed.getvalue()
     assert len(raw_rows(tmp_path / "runs.csv")) == 2 and len(raw_rows(tmp_path / "errors.csv")) == 4
 
@@ -324,7 +357,7 @@ def bad_models(tmp_path_factory) -> dict[str, str]:
         (["--methods", "compass", "random", "--models", "compass={missing}"], "--models compass: no such file"),
         (["--methods", "compass", "--models", "compass={compass}", "--targets", "3"],
          "trained with 2 targets.*\\[3\\]"),
-        (["--methods", "compass", "--models", "compass={mlp}"], "MultiInputActorCriticPolicy, not a CompassPolicy"),
+        (["--methods", "compass", "--models", "compass={mlp}"], "the policy is not CompassPolicy"),
         (["--methods", "compass", "--models", "compass={corrupt}"], "zip"),
         (["--methods", "random", "--agents", "2", "40"], "n_agents must be .* got 40"),
         (["--methods", "random", "--budget", "0"], "budget must be"),
@@ -540,18 +573,19 @@ def test_env_kwargs_reach_every_run_and_are_kept_per_folder(tmp_path, capsys):
         ev.main([*argv, "--env-kwargs", "n_nodes:50"])
 
 
-def test_stamp_star_no_comm_runs_without_communication(tmp_path):
+def test_stamp_star_no_communication_runs_without_communication(tmp_path):
     path = train_tiny(tmp_path / "stamp_star.zip", share_parameters=False, centralized_critic=False)
     out = tmp_path / "out"
-    evaluate(out, methods=["stamp_star", "stamp_star_no_comm"], models={"stamp_star": path, "stamp_star_no_comm": path},
+    pair = ["stamp_star", "stamp_star_no_communication"]
+    evaluate(out, methods=pair, models=dict.fromkeys(pair, path),
              grid=[*SMALL[:-7], "--runs", "2", "--fig3-runs", "0", "--default-setting", "30", "2"])  # fmt: skip
     rows = ev.read_results(out / "runs.csv")
-    by_method = {m: [r for r in rows if r["method"] == m] for m in ("stamp_star", "stamp_star_no_comm")}
+    by_method = {m: [r for r in rows if r["method"] == m] for m in ("stamp_star", "stamp_star_no_communication")}
     assert [len(v) for v in by_method.values()] == [2, 2]
     # The same policy on the same episodes sees other observations without communication, so it plays otherwise.
-    pairs = zip(by_method["stamp_star"], by_method["stamp_star_no_comm"], strict=True)
+    pairs = zip(by_method["stamp_star"], by_method["stamp_star_no_communication"], strict=True)
     assert not all(np.array_equal(a["unc_over_time"], b["unc_over_time"]) for a, b in pairs)
-    spec = ev.RunSpec("stamp_star_no_comm", 30, 2, 2, 10, 0, 100_000, (("communication", "shared"),))
+    spec = ev.RunSpec("stamp_star_no_communication", 30, 2, 2, 10, 0, 100_000, (("communication", "shared"),))
     assert spec.env_kwargs()["communication"] == "none"
     assert "communication" not in ev.RunSpec("stamp_star", 30, 2, 2, 10, 0, 100_000).env_kwargs()
 
@@ -583,7 +617,7 @@ def test_distinct_destinations_reach_the_learned_teams_and_are_kept_per_folder(m
 @pytest.mark.parametrize(
     "extra",
     [
-        ["--methods", "stamp_star_no_comm", "--models", "stamp_star_no_comm=unused.zip"],
+        ["--methods", "stamp_star_no_communication", "--models", "stamp_star_no_communication=unused.zip"],
         ["--methods", "compass", "--models", "compass=unused.zip", "--env-kwargs", "communication:none"],
     ],
 )

@@ -26,4 +26,3 @@ def require(name: str, value: Any, ok: bool, allowed: str) -> None:
     """Raise ``ValueError("<name> must be <allowed>, got <value>")`` unless ``ok``."""
     if not ok:
         raise ValueError(f"{name} must be {allowed}, got {value!r}")
-

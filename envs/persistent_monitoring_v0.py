@@ -122,7 +122,8 @@ if TYPE_CHECKING:
 
 # The paper's reward weights at the end of its curriculum (rho = 1): alpha_info, alpha_cov, alpha_path.
 PAPER_FINAL_REWARD_WEIGHTS = (1.5, 0.4, 0.1)
-# The window keeps rows younger than this many temporal length scales (the authors' code: docs/design_notes.md).
+# The window keeps rows younger than this many temporal length scales (ours; the authors' code keeps 1.993, where
+# the Matern nu=1.5 correlation falls to 1%: docs/design_notes.md).
 WINDOW_LENGTH_SCALES = 2.0
 # Shortest-path distances to the nearest agent are clipped here (about the side of the square).
 AGENT_DISTANCE_CLIP = 1.0
@@ -176,6 +177,9 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         or "targets" (at each target's true position, a privileged training signal; see the Rewards section)
     :param space_length_scale: spatial length scale of the GP kernel (authors' code: 0.1)
     :param time_length_scale: temporal length scale of the GP kernel, time units (ours: 0.4)
+    :param window_length_scales: rows older than this many temporal length scales are forgotten (ours: 2.0)
+    :param sample_spacing: None senses once per agent at the end of each step; a distance s senses every s of
+        travel along each agent's path, counted from its start node (the authors' code: 0.1; see Sensing)
     :param mission_end: how the budget's last step ends an episode, "truncation" or "termination" (Episode end)
     :param communication: what an agent observes, the team's belief and positions ("shared"), its own measurements
         with the team's positions ("positions", ours) or only its own measurements and position ("none", the
@@ -210,6 +214,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         info_gain_at: str = "nodes",
         space_length_scale: float = 0.1,
         time_length_scale: float = 0.4,
+        window_length_scales: float = WINDOW_LENGTH_SCALES,
+        sample_spacing: float | None = None,
         mission_end: str = "truncation",
         communication: str = "shared",
         obs_dtype: str = "float16",
@@ -222,7 +228,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             sensing_radius=sensing_radius, target_speed=target_speed, budget=budget, history=history,
             pool_stride=pool_stride, horizon=horizon, reward_weights=reward_weights,
             detection_position=detection_position, info_gain_at=info_gain_at, space_length_scale=space_length_scale,
-            time_length_scale=time_length_scale, mission_end=mission_end, communication=communication,
+            time_length_scale=time_length_scale, window_length_scales=window_length_scales,
+            sample_spacing=sample_spacing, mission_end=mission_end, communication=communication,
             obs_dtype=obs_dtype, track_metrics=track_metrics, render_mode=render_mode, render_target=render_target,
         )  # fmt: skip
         require("n_nodes", n_nodes, is_integer(n_nodes) and 3 <= n_nodes <= MAX_NODES,
@@ -250,6 +257,11 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "a number > 0")  # fmt: skip
         require("time_length_scale", time_length_scale, is_real(time_length_scale) and time_length_scale > 0,
                 "a number > 0")  # fmt: skip
+        require("window_length_scales", window_length_scales,
+                is_real(window_length_scales) and window_length_scales > 0, "a number > 0")  # fmt: skip
+        require("sample_spacing", sample_spacing,
+                sample_spacing is None or (is_real(sample_spacing) and sample_spacing > 0),
+                "None or a number > 0")  # fmt: skip
         require("mission_end", mission_end, mission_end in MISSION_ENDS, f"one of {MISSION_ENDS}")
         require("communication", communication, communication in COMMUNICATIONS, f"one of {COMMUNICATIONS}")
         require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
@@ -275,6 +287,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.info_gain_at = info_gain_at
         self.space_length_scale = float(space_length_scale)
         self.time_length_scale = float(time_length_scale)
+        self.window_length_scales = float(window_length_scales)
+        self.sample_spacing = None if sample_spacing is None else float(sample_spacing)
         self.mission_end = mission_end
         self.communication = communication
         self.obs_dtype = obs_dtype
@@ -310,7 +324,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._figure: Figure | None = None
 
     def _new_belief(self) -> TargetBeliefs:
-        window = WINDOW_LENGTH_SCALES * self.time_length_scale
+        window = self.window_length_scales * self.time_length_scale
         return TargetBeliefs(self.n_targets, self.space_length_scale, self.time_length_scale, window, GP_JITTER)
 
     # ----------------------------------------------------------------------------------------------- spaces
@@ -353,6 +367,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.steps = 0
         self.trajectories = [[int(v)] for v in self.agent_nodes]
         self.visits = np.zeros(self.n_targets, dtype=np.int64)
+        # Distance each agent has travelled since its last sample (sample_spacing); the start node is a sample.
+        self._since_sample = np.zeros(self.n_agents)
         self._metric_sums = dict.fromkeys(("avg_unc", "jsd", "rmse"), 0.0)
         self._metric_steps = 0
         static = np.concatenate([self.graph.positions, self.graph.laplacian_encoding, np.zeros((self.n_nodes, 1))], 1)
@@ -383,8 +399,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         moves = self._validated_moves(actions)
-        destinations = self.graph.neighbors[self.agent_nodes, moves]
-        move_lengths = self.graph.edge_lengths[self.agent_nodes, moves]
+        origins = self.agent_nodes
+        start_time = self.time
+        destinations = self.graph.neighbors[origins, moves]
+        move_lengths = self.graph.edge_lengths[origins, moves]
 
         self.agent_nodes = destinations
         self.time += float(move_lengths.max())  # agents move at unit speed; the step ends when the last arrives
@@ -397,7 +415,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             each.forget_before(self.time - each.window)
         _, var_before = belief.predict_at_query_points([self.time])
         target_var_before = self._variance_at_targets() if self.info_gain_at == "targets" else None
-        self._record_observations()
+        self._record_observations(origins, move_lengths, start_time)
         # The team belief's prediction feeds the shared features and the node-averaged IG; skipped if neither needs it.
         team_prediction = None
         if self.communication == "shared" or self.info_gain_at == "nodes":
@@ -517,34 +535,104 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         """(N,) the GP variance of each target at its own true position now."""
         return self._belief.variance_of_each_at(self.routes.positions(self.time), self.time)
 
-    def _record_observations(self) -> None:
-        """Sense every target from every agent's node; record the team's observations (and each agent's own)."""
-        agent_xy = self.graph.positions[self.agent_nodes]
-        target_xy = self.routes.positions(self.time)
-        detected = np.linalg.norm(agent_xy[:, None] - target_xy[None], axis=-1) <= self.sensing_radius  # (M, N)
-        self.visits += detected.any(0)
-        # Agents sharing a node make one observation (duplicate GP inputs would make the kernel singular).
-        _, first = np.unique(self.agent_nodes, return_index=True)
-        self._belief.add(*self._observation_rows(agent_xy[first], detected[first], target_xy))
+    def _record_observations(
+        self, origins: np.ndarray | None = None, move_lengths: np.ndarray | None = None, start_time: float = 0.0
+    ) -> None:
+        """Sense from this step's samples (:meth:`_samples`); record the team's observations and each agent's own.
+
+        :param origins: (M,) the nodes the agents left in this step (None at reset: sense at the start nodes)
+        :param move_lengths: (M,) the lengths of their moves
+        :param start_time: the time the step began
+        """
+        owner, xy, times = self._samples(origins, move_lengths, start_time)
+        instants, at_instant = np.unique(times, return_inverse=True)
+        target_xy = np.stack([self.routes.positions(t) for t in instants])  # (I, N, 2)
+        sample_target_xy = target_xy[at_instant]  # (S, N, 2)
+        detected = np.linalg.norm(xy[:, None] - sample_target_xy, axis=-1) <= self.sensing_radius  # (S, N)
+        # A visit is an instant at which some sample detects the target (at most one per instant).
+        seen_at = np.zeros((len(instants), self.n_targets), dtype=bool)
+        np.logical_or.at(seen_at, at_instant, detected)
+        self.visits += seen_at.sum(0)
+        self._belief.add(*self._observation_rows(xy, at_instant, instants, detected, target_xy))
         for m, belief in enumerate(self._agent_beliefs):
-            belief.add(*self._observation_rows(agent_xy[m : m + 1], detected[m : m + 1], target_xy))
+            own = owner == m
+            belief.add(*self._observation_rows(xy[own], at_instant[own], instants, detected[own], target_xy))
+
+    def _samples(
+        self, origins: np.ndarray | None, move_lengths: np.ndarray | None, start_time: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where and when the agents sense in this step: owner agent (S,), positions (S, 2), times (S,).
+
+        Without ``sample_spacing`` every agent senses once, at its node at the step's end (at reset, at its start
+        node). With it, agent m senses every ``sample_spacing`` of travel: at the distances ``d`` along its edge where
+        its travelled distance since the episode began is a multiple of the spacing, at the point ``d / L`` of the way
+        along the edge and at the time ``start_time + d`` (unit speed); an agent that waits at its node senses nothing.
+        Samples are ordered by time, and at equal times by node index (agents sharing a node make one row).
+        """
+        if origins is None or self.sample_spacing is None:
+            agents = np.argsort(self.agent_nodes, kind="stable")
+            return agents, self.graph.positions[self.agent_nodes[agents]], np.full(self.n_agents, self.time)
+        assert move_lengths is not None  # given with origins
+        spacing = self.sample_spacing
+        reach = self._since_sample + move_lengths
+        counts = np.floor(reach / spacing).astype(np.int64)
+        owner = np.repeat(np.arange(self.n_agents), counts)
+        # the k-th sample of agent m lies k * spacing - (distance since its last sample) along its edge
+        k = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + 1
+        along = k * spacing - self._since_sample[owner]
+        self._since_sample = reach - counts * spacing
+        start_xy = self.graph.positions[origins[owner]]
+        end_xy = self.graph.positions[self.agent_nodes[owner]]
+        fraction = along / move_lengths[owner]
+        xy = start_xy + fraction[:, None] * (end_xy - start_xy)
+        times = start_time + along
+        order = np.argsort(times, kind="stable")
+        return owner[order], xy[order], times[order]
 
     def _observation_rows(
-        self, node_xy: np.ndarray, node_detected: np.ndarray, target_xy: np.ndarray
+        self, xy: np.ndarray, at_instant: np.ndarray, instants: np.ndarray, detected: np.ndarray, target_xy: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """GP rows, values and membership (:meth:`TargetBeliefs.add`) of observations from distinct nodes now.
+        """GP rows, values and membership (:meth:`TargetBeliefs.add`) of samples ordered by time.
 
-        :param node_xy: (n, 2) the observing nodes' positions
-        :param node_detected: (n, N) which targets each node detects
+        At each instant: one miss row per distinct sample position (y = 0 for the targets it does not detect), then
+        one detection row per target detected (y = 1, at the target's position, or with ``detection_position="agent"``
+        every sample's row carries its detections).
+
+        :param xy: (S, 2) the samples' positions
+        :param at_instant: (S,) index of each sample's time in ``instants``
+        :param instants: (I,) the distinct sample times, increasing
+        :param detected: (S, N) which targets each sample detects
+        :param target_xy: (I, N, 2) the targets' true positions at each instant
+        """
+        blocks = []
+        for i in np.unique(at_instant):
+            idx = np.flatnonzero(at_instant == i)
+            if len(idx) > 1:  # samples at one place and time (agents sharing a node) make one row
+                _, first = np.unique(xy[idx], axis=0, return_index=True)
+                idx = idx[np.sort(first)]
+            blocks.append(self._instant_rows(xy[idx], detected[idx], target_xy[i], float(instants[i])))
+        if not blocks:
+            return np.empty((0, 3)), np.empty((self.n_targets, 0)), np.empty((self.n_targets, 0), dtype=bool)
+        rows, values, member = zip(*blocks, strict=True)
+        return np.concatenate(rows), np.concatenate(values, axis=1), np.concatenate(member, axis=1)
+
+    def _instant_rows(
+        self, node_xy: np.ndarray, node_detected: np.ndarray, target_xy: np.ndarray, time: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """GP rows, values and membership of observations from distinct positions at one instant.
+
+        :param node_xy: (n, 2) the observing positions
+        :param node_detected: (n, N) which targets each position detects
         :param target_xy: (N, 2) the targets' true positions
+        :param time: the instant
         """
         n_nodes = len(node_xy)
-        stamps = np.full((n_nodes, 1), self.time)
+        stamps = np.full((n_nodes, 1), time)
         if self.detection_position == "agent":
             values = node_detected.T.astype(float)
             return np.hstack([node_xy, stamps]), values, np.ones_like(values, dtype=bool)
         seen = np.flatnonzero(node_detected.any(0))
-        hit_rows = np.hstack([target_xy[seen], np.full((len(seen), 1), self.time)])
+        hit_rows = np.hstack([target_xy[seen], np.full((len(seen), 1), time)])
         rows = np.vstack([np.hstack([node_xy, stamps]), hit_rows])
         member = np.zeros((self.n_targets, len(rows)), dtype=bool)
         member[:, :n_nodes] = ~node_detected.T

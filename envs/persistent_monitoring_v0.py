@@ -545,6 +545,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         :param start_time: the time the step began
         """
         owner, xy, times = self._samples(origins, move_lengths, start_time)
+        if len(times) == 0:  # no agent reached its next sample point in this step
+            return
         instants, at_instant = np.unique(times, return_inverse=True)
         target_xy = np.stack([self.routes.positions(t) for t in instants])  # (I, N, 2)
         sample_target_xy = target_xy[at_instant]  # (S, N, 2)

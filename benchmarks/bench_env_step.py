@@ -1,10 +1,12 @@
 """Wall-clock cost of ``persistent_monitoring_v0`` steps, against per-step scikit-learn GP refits.
 
-For each graph size K (default 100, 200, 400; M = 3 agents, N = 8 targets, other arguments at their defaults,
-training mode ``track_metrics=False``) this runs full episodes with random valid actions (sampled from each agent's
-``action_mask``, outside the timed regions) and reports
+For each graph size K (default 100, 200, 400; M = 3 agents, N = 8 targets, training mode ``track_metrics=False``)
+and each regime (today's defaults, and ``CALIBRATED_REGIME``: the authors' GP and sensing, docs/calibration.md) this
+runs full episodes with random valid actions (sampled from each agent's ``action_mask``, outside the timed regions)
+and reports
 
-- the median time of one ``env.step(actions)`` (the env's batched, incremental GP belief),
+- the median time of one ``env.step(actions)`` over whole episodes (the env's batched, incremental GP belief),
+- the median over the last five steps of every episode (the belief holds the most rows there),
 - the median time of ``env.reset()``,
 - the amortised cost per step including reset: (all reset time + all step time) / number of steps,
 - the median time of a reference step: ``env.step`` followed by what the authors' code does every step, a fresh
@@ -19,7 +21,7 @@ and the largest differences are printed. Every process is held to one BLAS/OpenM
 Run from the repository root::
 
     python benchmarks/bench_env_step.py
-    python benchmarks/bench_env_step.py --nodes 100 200 400 --episodes 60 --seed 0
+    python benchmarks/bench_env_step.py --nodes 100 200 400 --episodes 20 --seed 0
 """
 
 from __future__ import annotations
@@ -45,13 +47,20 @@ from sklearn.gaussian_process.kernels import Matern  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
-from compass_sb3.envs.persistent_monitoring_v0 import GP_JITTER, PersistentMonitoringEnv  # noqa: E402
+from compass_sb3.envs.persistent_monitoring_v0 import (  # noqa: E402
+    CALIBRATED_REGIME,
+    GP_JITTER,
+    PersistentMonitoringEnv,
+)
 from compass_sb3.registration import PAPER_SETTING  # noqa: E402
 
 DEFAULT_NODES = (100, 200, 400)
 N_AGENTS, N_TARGETS = PAPER_SETTING["n_agents"], PAPER_SETTING["n_targets"]
-# 60 episodes of 30 steps give 1800 timed steps and 60 resets per K; the default run takes about a minute on 2 cores.
-DEFAULT_EPISODES = 60
+# 20 episodes of 30 steps give 600 timed steps and 20 resets per K and regime (the reference's refits dominate the
+# run's time).
+DEFAULT_EPISODES = 20
+REGIMES: dict[str, dict[str, Any]] = {"default": {}, "calibrated": CALIBRATED_REGIME}
+LAST_STEPS = 5
 DEFAULT_SEED = 0
 # Untimed episodes per K before measuring (imports, allocator and cache warm-up).
 WARMUP_EPISODES = 1
@@ -118,7 +127,9 @@ class Timings:
     """Raw timings (nanoseconds) of one graph size, and the reference's largest deviation from the env's belief."""
 
     n_nodes: int
+    regime: str
     step_ns: list[int] = field(default_factory=list)
+    last_steps_ns: list[int] = field(default_factory=list)
     reset_ns: list[int] = field(default_factory=list)
     reference_step_ns: list[int] = field(default_factory=list)
     max_mean_diff: float = 0.0
@@ -127,6 +138,10 @@ class Timings:
     def median_step_ms(self) -> float:
         """Median env step time (ms)."""
         return float(np.median(self.step_ns)) / NS_PER_MS
+
+    def median_last_steps_ms(self) -> float:
+        """Median env step time over the last ``LAST_STEPS`` steps of every episode (ms)."""
+        return float(np.median(self.last_steps_ns)) / NS_PER_MS
 
     def median_reset_ms(self) -> float:
         """Median env reset time (ms)."""
@@ -145,10 +160,10 @@ class Timings:
         return self.median_reference_step_ms() / self.median_step_ms()
 
 
-def make_env(n_nodes: int) -> PersistentMonitoringEnv:
-    """The benchmarked configuration: K nodes, M agents, N targets, defaults otherwise, training mode."""
+def make_env(n_nodes: int, regime: str) -> PersistentMonitoringEnv:
+    """The benchmarked configuration: K nodes, M agents, N targets, the regime's keywords, training mode."""
     return persistent_monitoring_v0.parallel_env(
-        n_nodes=n_nodes, n_agents=N_AGENTS, n_targets=N_TARGETS, track_metrics=False
+        n_nodes=n_nodes, n_agents=N_AGENTS, n_targets=N_TARGETS, track_metrics=False, **REGIMES[regime]
     )
 
 
@@ -178,6 +193,7 @@ def run_episode(
     reference.env.reset(seed=seed)
     if timings is not None:
         timings.reset_ns.append(reset_ns)
+    episode_ns = []
     while env.agents:
         actions = random_actions(observations, rng)
         start = time.perf_counter_ns()
@@ -188,23 +204,25 @@ def run_episode(
         reference_ns = time.perf_counter_ns() - start
         if not np.array_equal(env.agent_nodes, reference.env.agent_nodes):
             raise RuntimeError("the reference env diverged from the benchmarked env")
+        episode_ns.append(step_ns)
         if timings is not None:
             timings.step_ns.append(step_ns)
             timings.reference_step_ns.append(reference_ns)
     if timings is not None:
+        timings.last_steps_ns.extend(episode_ns[-LAST_STEPS:])
         mean_diff, std_diff = reference_deviation(reference.env, reference)
         timings.max_mean_diff = max(timings.max_mean_diff, mean_diff)
         timings.max_std_diff = max(timings.max_std_diff, std_diff)
 
 
-def benchmark(n_nodes: int, episodes: int, seed: int) -> Timings:
-    """Time ``episodes`` episodes at K = ``n_nodes`` after ``WARMUP_EPISODES`` untimed ones."""
-    env, reference_env = make_env(n_nodes), make_env(n_nodes)
+def benchmark(n_nodes: int, regime: str, episodes: int, seed: int) -> Timings:
+    """Time ``episodes`` episodes at K = ``n_nodes`` in ``regime`` after ``WARMUP_EPISODES`` untimed ones."""
+    env, reference_env = make_env(n_nodes, regime), make_env(n_nodes, regime)
     reference = SklearnRefitReference(reference_env)
     rng = np.random.default_rng([seed, n_nodes])
     for episode in range(WARMUP_EPISODES):
         run_episode(env, reference, seed + WARMUP_SEED_OFFSET + episode, rng, None)
-    timings = Timings(n_nodes)
+    timings = Timings(n_nodes, regime)
     for episode in range(episodes):
         run_episode(env, reference, seed + episode, rng, timings)
     env.close()
@@ -224,14 +242,16 @@ def header(args: argparse.Namespace) -> str:
 def markdown_table(results: list[Timings]) -> str:
     """The results as a Markdown table, one row per K."""
     lines = [
-        "| K | ours median step (ms) | ours reset (ms) | ours amortised incl. reset (ms/step) "
-        "| sklearn-refit reference step (ms) | speed-up (reference / ours median) |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| K | regime | ours median step (ms) | last-five median (ms) | ours reset (ms) "
+        "| ours amortised incl. reset (ms/step) | sklearn-refit reference step (ms) "
+        "| speed-up (reference / ours median) |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
         lines.append(
-            f"| {r.n_nodes} | {r.median_step_ms():.3f} | {r.median_reset_ms():.2f} | {r.amortised_step_ms():.3f} "
-            f"| {r.median_reference_step_ms():.3f} | {r.speedup():.1f}x |"
+            f"| {r.n_nodes} | {r.regime} | {r.median_step_ms():.3f} | {r.median_last_steps_ms():.3f} "
+            f"| {r.median_reset_ms():.2f} | {r.amortised_step_ms():.3f} | {r.median_reference_step_ms():.3f} "
+            f"| {r.speedup():.1f}x |"
         )
     return "\n".join(lines)
 
@@ -241,12 +261,23 @@ def ratio_lines(results: list[Timings]) -> list[str]:
     lines = ["Ratios (median reference step / median ours step):"]
     for r in results:
         lines.append(
-            f"  K={r.n_nodes}: {r.median_reference_step_ms():.3f} / {r.median_step_ms():.3f} = {r.speedup():.1f}x "
-            f"({len(r.step_ns)} steps, {len(r.reset_ns)} resets)"
+            f"  K={r.n_nodes}, {r.regime}: {r.median_reference_step_ms():.3f} / {r.median_step_ms():.3f} = "
+            f"{r.speedup():.1f}x ({len(r.step_ns)} steps, {len(r.reset_ns)} resets)"
         )
+    by_key = {(r.n_nodes, r.regime): r for r in results}
+    lines.append("Calibrated regime against the default regime's median step, same run:")
+    for n_nodes in sorted({r.n_nodes for r in results}):
+        default, calibrated = by_key.get((n_nodes, "default")), by_key.get((n_nodes, "calibrated"))
+        if default and calibrated:
+            base = default.median_step_ms()
+            lines.append(
+                f"  K={n_nodes}: median {calibrated.median_step_ms():.3f} / {base:.3f} = "
+                f"{calibrated.median_step_ms() / base:.2f}x, last five {calibrated.median_last_steps_ms():.3f} / "
+                f"{base:.3f} = {calibrated.median_last_steps_ms() / base:.2f}x"
+            )
     lines.append("Reference vs env belief at each episode's last step (max abs difference):")
     for r in results:
-        lines.append(f"  K={r.n_nodes}: mean {r.max_mean_diff:.2e}, std {r.max_std_diff:.2e}")
+        lines.append(f"  K={r.n_nodes}, {r.regime}: mean {r.max_mean_diff:.2e}, std {r.max_std_diff:.2e}")
     return lines
 
 
@@ -254,7 +285,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Command-line arguments."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nodes", type=int, nargs="+", default=list(DEFAULT_NODES), help="graph sizes K")
-    parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="timed episodes per K")
+    parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="timed episodes per K and regime")
+    parser.add_argument("--regimes", nargs="+", choices=list(REGIMES), default=list(REGIMES), help="regimes timed")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="first episode seed; actions derive from it")
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -268,7 +300,7 @@ def main(argv: list[str] | None = None) -> None:
     print(header(args))
     print()
     with threadpool_limits(limits=1):
-        results = [benchmark(n_nodes, args.episodes, args.seed) for n_nodes in args.nodes]
+        results = [benchmark(n, regime, args.episodes, args.seed) for n in args.nodes for regime in args.regimes]
     print(markdown_table(results))
     print()
     print("\n".join(ratio_lines(results)))

@@ -1,4 +1,4 @@
-"""Gaussian-process beliefs over target presence: one GP per target, batched and updated incrementally.
+"""Gaussian-process beliefs over target presence: one GP per target, over one shared table of rows.
 
 Each target ``j`` has a zero-mean GP over ``(x, y, t)`` with a Matérn (nu = 1.5) kernel on the scaled distance
 ``r = sqrt(|dp|^2 / l_s^2 + dt^2 / l_t^2)`` and prior variance 1: the kernel of scikit-learn's
@@ -6,11 +6,16 @@ Each target ``j`` has a zero-mean GP over ``(x, y, t)`` with a Matérn (nu = 1.5
 jitter on the diagonal (scikit-learn's ``alpha``).
 
 All targets share one table of observation *rows* (oldest first). A row belongs to some targets and not to others
-(``member``), and carries one value per target (``values``). For target ``j`` the covariance over the table is
-``K~_j = M_j (K + jitter I) M_j + (I - M_j)``, ``M_j = diag(member_j)``: rows that do not belong to ``j`` are
-decoupled unit-variance dummies that contribute nothing to its posterior. The inverses ``P_j = K~_j^{-1}`` are kept
-for all targets at once and updated by block formulas: appending rows uses the Schur complement, dropping the
-oldest rows (the sliding time window) uses the inverse of a leading block. Neither refits from scratch.
+(``member``), and carries one value per target (``values``). Target ``j``'s GP is conditioned on its member rows only.
+
+The targets' member sets overlap almost entirely (the misses, the bulk of the rows, belong to every target that the
+sample did not detect), so the work is shared: the *shared* rows U (members of at least half the targets) have one
+inverse kernel matrix ``P = (K_UU + jitter I)^-1``, updated by block formulas when rows are appended (Schur
+complement) and when the oldest leave the window (inverse of a leading block). Target ``j``'s member set is U less
+the shared rows it does not own (``D_j``) plus its own rows outside U (``H_j``); both are small, and its posterior
+follows from ``P`` by two exact block steps (dropping ``D_j`` from U by the inverse of ``P``'s ``D_j`` block, then
+adding ``H_j`` by its Schur complement), folded into a small per-target matrix. A prediction at Q points then costs
+one ``n_U x n_U`` by ``n_U x Q`` product for all targets, not one per target.
 """
 
 from __future__ import annotations
@@ -76,9 +81,10 @@ class TargetBeliefs:
         self.rows = np.empty((0, 3))
         self.values = np.empty((n, 0))
         self.member = np.empty((n, 0), dtype=bool)
-        self.precision = np.empty((n, 0, 0))
+        self.shared = np.empty(0, dtype=bool)
+        self.shared_precision = np.empty((0, 0))
         self._row_query_sq_dist = np.empty((0, len(self.query_points)))
-        self._alpha: np.ndarray | None = None
+        self._solver: _Solver | None = None
         self._updates = 0
 
     @property
@@ -92,45 +98,38 @@ class TargetBeliefs:
         d_time = a[:, None, 2] - b[None, :, 2]
         return (d_space**2).sum(-1) / self.space_length_scale**2 + d_time**2 / self.time_length_scale**2
 
-    def _masked_block(self, kernel: np.ndarray, member_a: np.ndarray, member_b: np.ndarray) -> np.ndarray:
-        """Per-target kernel block ``M_a K M_b`` of shape (N, n_a, n_b)."""
-        return kernel[None] * (member_a[:, :, None] & member_b[:, None, :])
+    def kernel(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Matérn kernel matrix between rows ``a`` (n, 3) and ``b`` (m, 3), without jitter."""
+        return matern32(self.scaled_sq_dist(a, b))
 
-    def _own_block(self, rows: np.ndarray, member: np.ndarray) -> np.ndarray:
-        """Per-target ``K~`` of ``rows`` with themselves: jittered members, unit dummies for non-members."""
-        kernel = matern32(self.scaled_sq_dist(rows, rows)) + self.jitter * np.eye(len(rows))
-        block = self._masked_block(kernel, member, member)
-        diag = np.arange(len(rows))
-        block[:, diag, diag] += ~member
-        return block
+    def _jittered_kernel(self, rows: np.ndarray) -> np.ndarray:
+        return self.kernel(rows, rows) + self.jitter * np.eye(len(rows))
 
     def add(self, rows: np.ndarray, values: np.ndarray, member: np.ndarray) -> None:
         """Append observation rows.
 
-        :param rows: (b, 3) positions and times ``(x, y, t)`` of the new rows
+        :param rows: (b, 3) positions and times ``(x, y, t)`` of the new rows, not older than the table's newest
         :param values: (N, b) observed value of each row for each target
         :param member: (N, b) whether each row belongs to each target's GP
         """
         if len(rows) == 0:
             return
-        new_block = self._own_block(rows, member)
-        if self.n_rows == 0:
-            self.precision = np.linalg.inv(new_block)
-        else:
-            cross = self._masked_block(matern32(self.scaled_sq_dist(self.rows, rows)), self.member, member)
-            p_cross = self.precision @ cross
-            schur_inv = np.linalg.inv(new_block - cross.transpose(0, 2, 1) @ p_cross)
+        shared = 2 * member.sum(0) >= self.n_targets
+        new = rows[shared]
+        if len(new) and not self.shared.any():
+            self.shared_precision = np.linalg.inv(self._jittered_kernel(new))
+        elif len(new):
+            precision = self.shared_precision
+            cross = self.kernel(self.rows[self.shared], new)
+            p_cross = precision @ cross
+            schur_inv = np.linalg.inv(self._jittered_kernel(new) - cross.T @ p_cross)
             top_right = -p_cross @ schur_inv
-            n = self.n_rows
-            precision = np.empty((self.n_targets, n + len(rows), n + len(rows)))
-            precision[:, :n, :n] = self.precision - top_right @ p_cross.transpose(0, 2, 1)
-            precision[:, :n, n:] = top_right
-            precision[:, n:, :n] = top_right.transpose(0, 2, 1)
-            precision[:, n:, n:] = schur_inv
-            self.precision = precision
+            self.shared_precision = np.block([[precision - top_right @ p_cross.T, top_right],
+                                              [top_right.T, schur_inv]])  # fmt: skip
         self.rows = np.concatenate([self.rows, rows])
         self.values = np.concatenate([self.values, np.where(member, values, 0.0)], axis=1)
         self.member = np.concatenate([self.member, member], axis=1)
+        self.shared = np.concatenate([self.shared, shared])
         self._row_query_sq_dist = np.concatenate([self._row_query_sq_dist, self._sq_dist_to_query(rows)])
         self._after_update()
 
@@ -139,35 +138,30 @@ class TargetBeliefs:
         n_old = int(np.searchsorted(self.rows[:, 2], t_min, side="left"))
         if n_old == 0:
             return
-        p11 = self.precision[:, :n_old, :n_old]
-        p12 = self.precision[:, :n_old, n_old:]
-        p22 = self.precision[:, n_old:, n_old:]
-        self.precision = p22 - p12.transpose(0, 2, 1) @ np.linalg.solve(p11, p12)
+        u_old = int(self.shared[:n_old].sum())
+        if u_old:
+            p11 = self.shared_precision[:u_old, :u_old]
+            p12 = self.shared_precision[:u_old, u_old:]
+            p22 = self.shared_precision[u_old:, u_old:]
+            self.shared_precision = p22 - p12.T @ np.linalg.solve(p11, p12)
         self.rows = self.rows[n_old:]
         self.values = self.values[:, n_old:]
         self.member = self.member[:, n_old:]
+        self.shared = self.shared[n_old:]
         self._row_query_sq_dist = self._row_query_sq_dist[n_old:]
         self._after_update()
 
     def _after_update(self) -> None:
         self._updates += 1
-        if self._updates % REFRESH_INTERVAL == 0 and self.n_rows:
-            self.precision = np.linalg.inv(self._own_block(self.rows, self.member))
-        self.precision = 0.5 * (self.precision + self.precision.transpose(0, 2, 1))
-        self._alpha = None
+        if self._updates % REFRESH_INTERVAL == 0:
+            self.refit()
+        self.shared_precision = 0.5 * (self.shared_precision + self.shared_precision.T)
+        self._solver = None
 
     def refit(self) -> None:
-        """Recompute the inverses from scratch (the reference that the incremental updates must match)."""
-        if self.n_rows:
-            self.precision = np.linalg.inv(self._own_block(self.rows, self.member))
-        self._alpha = None
-
-    @property
-    def alpha(self) -> np.ndarray:
-        """(N, n) weights ``P_j y_j`` of the posterior mean, zero on non-member rows."""
-        if self._alpha is None:
-            self._alpha = np.einsum("jab,jb->ja", self.precision, self.values) * self.member
-        return self._alpha
+        """Recompute the shared inverse from scratch (the reference that the incremental updates must match)."""
+        self.shared_precision = np.linalg.inv(self._jittered_kernel(self.rows[self.shared]))
+        self._solver = None
 
     def cross_covariance(self, row_sq_dist_space: np.ndarray, times: ArrayLike) -> np.ndarray:
         """Kernel between the rows and query points given their spatial squared distances.
@@ -186,19 +180,9 @@ class TargetBeliefs:
 
         :return: mean (N, Q) and variance (N, Q)
         """
-        if self.n_rows == 0:
-            shape = (self.n_targets, cross.shape[1])
-            return np.zeros(shape), np.ones(shape)
-        mean = self.alpha @ cross
-        n_targets, n = self.n_targets, self.n_rows
-        # The cross-covariance is shared by all targets, so one (N n, n) x (n, Q) product serves them all.
-        weighted = (self._masked_precision().reshape(n_targets * n, n) @ cross).reshape(n_targets, n, -1)
-        var = 1.0 - np.einsum("jaq,aq->jq", weighted, cross)
-        return mean, np.maximum(var, 0.0)
-
-    def _masked_precision(self) -> np.ndarray:
-        """(N, n, n) the inverses with the dummy (non-member) rows and columns zeroed."""
-        return self.precision * (self.member[:, :, None] & self.member[:, None, :])
+        if self._solver is None:
+            self._solver = _Solver(self)
+        return self._solver.predict(cross)
 
     def predict_at_query_points(self, times: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at the query points for each time in ``times``: (N, T * Q), time-major."""
@@ -213,12 +197,105 @@ class TargetBeliefs:
         return ((self.rows[:, None, :2] - np.asarray(xy, dtype=float)[None, :, :]) ** 2).sum(-1)
 
     def variance_of_each_at(self, xy: np.ndarray, t: float) -> np.ndarray:
-        """(N,) the posterior variance of target ``j`` at its own point ``xy[j]`` (xy: (N, 2)) at time ``t``.
+        """(N,) the posterior variance of target ``j`` at its own point ``xy[j]`` (xy: (N, 2)) at time ``t``."""
+        _, var = self.predict(xy, t)
+        return np.diagonal(var).copy()
 
-        The diagonal of :meth:`predict`'s variance at ``xy``, without the other targets' N - 1 points each.
-        """
-        if self.n_rows == 0:
-            return np.ones(self.n_targets)
-        cross = self.cross_covariance(self._sq_dist_to_points(xy), [t])  # (n, N): column j is target j's point
-        var = 1.0 - np.einsum("aj,jab,bj->j", cross, self._masked_precision(), cross)
-        return np.maximum(var, 0.0)
+
+class _Solver:
+    """What every prediction from one state of the table shares: the shared rows' weights and per-target folds.
+
+    For target j, with u = P k_U (k the kernel between the rows and a query point):
+
+    - dropping its non-member shared rows D from U: ``k_R^T K_RR^-1 k_R = k_U^T u - u_D^T A^-1 u_D``, ``A = P_DD``,
+      and the weights of R are ``w = u - P_:D A^-1 u_D``;
+    - adding its own rows H outside U: with ``r = k_H - K_HU w`` and ``S = K_HH - K_HU (P - P_:D A^-1 P_D:) K_UH``
+      (jittered), the variance is ``1 - k_R^T K_RR^-1 k_R - r^T S^-1 r`` and the mean ``c^T k_U + g^T S^-1 r``,
+      ``c = K_RR^-1 y_R`` (zero on D), ``g = y_H - K_HU c``.
+
+    Both are quadratic and linear forms in ``x = [u_D; k_H - K_HU u]`` (``r = x_H + K_HU P_:D A^-1 u_D``), so each
+    target keeps one small matrix ``M`` and vector ``m`` over its rows of x, padded to a common size.
+
+    :param beliefs: the table
+    """
+
+    def __init__(self, beliefs: TargetBeliefs) -> None:
+        member, rows, precision = beliefs.member, beliefs.rows, beliefs.shared_precision
+        self.precision = precision
+        self.shared = np.flatnonzero(beliefs.shared)
+        self.extra = np.flatnonzero(~beliefs.shared & member.any(0))  # rows outside U that some target owns
+        shared_member = member[:, self.shared]
+        self.dropped = np.flatnonzero(~shared_member.all(0))  # positions in U that some target does not own
+        self.active = member.any(1)
+        # Per target, its dropped rows (positions in self.dropped) and own extra rows (positions in self.extra),
+        # padded to common widths; padding is masked out of every matrix below.
+        d_pos, d_mask = _padded(~shared_member[:, self.dropped])
+        h_pos, h_mask = _padded(member[:, self.extra])
+        d_u = self.dropped[d_pos]  # (N, d) positions in U
+        d_pair = d_mask[:, :, None] & d_mask[:, None, :]
+        h_pair = h_mask[:, :, None] & h_mask[:, None, :]
+        a_inv = _masked_inverse(precision[d_u[:, :, None], d_u[:, None, :]], d_pair)  # (N, d, d)
+        weighted_values = beliefs.values[:, self.shared] @ precision  # (N, n_U): P y_U
+        dropped_weights = np.take_along_axis(weighted_values, d_u, axis=1) * d_mask
+        shift = np.einsum("jde,je->jd", a_inv, dropped_weights)
+        self.coefficients = weighted_values - np.einsum("ujd,jd->ju", precision[:, d_u], shift)  # c, zero on D
+        k_hu = beliefs.kernel(rows[self.extra], rows[self.shared])
+        self.k_hu_p = k_hu @ precision
+        k_hh = beliefs._jittered_kernel(rows[self.extra])
+        own_k_hu_p = self.k_hu_p[h_pos]  # (N, h, n_U)
+        own_k_hu = k_hu[h_pos]
+        bd = np.take_along_axis(own_k_hu_p, np.broadcast_to(d_u[:, None, :], (*h_pos.shape, d_u.shape[1])), axis=2)
+        bd = bd * (h_mask[:, :, None] & d_mask[:, None, :])
+        bd_a_inv = bd @ a_inv
+        schur = (k_hh[h_pos[:, :, None], h_pos[:, None, :]] - own_k_hu_p @ own_k_hu.transpose(0, 2, 1)
+                 + bd_a_inv @ bd.transpose(0, 2, 1))  # fmt: skip
+        s_inv = _masked_inverse(schur, h_pair)
+        own_values = np.take_along_axis(beliefs.values[:, self.extra], h_pos, axis=1)
+        g = (own_values - np.einsum("jhu,ju->jh", own_k_hu, self.coefficients)) * h_mask
+        n_d, n_h = d_pos.shape[1], h_pos.shape[1]
+        transform = np.broadcast_to(np.eye(n_d + n_h), (len(member), n_d + n_h, n_d + n_h)).copy()
+        transform[:, n_d:, :n_d] = bd_a_inv
+        inner = np.zeros_like(transform)
+        inner[:, :n_d, :n_d] = -a_inv
+        inner[:, n_d:, n_d:] = s_inv
+        self.quadratic = transform.transpose(0, 2, 1) @ inner @ transform
+        linear = np.concatenate([np.zeros((len(member), n_d)), np.einsum("jhk,jk->jh", s_inv, g)], axis=1)
+        self.linear = np.einsum("jba,jb->ja", transform, linear)
+        self.index = np.concatenate([d_pos, len(self.dropped) + h_pos], axis=1)
+
+    def predict(self, cross: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q)."""
+        n_targets, n_query = len(self.active), cross.shape[1]
+        k_u = cross[self.shared]
+        u = self.precision @ k_u
+        base = (k_u * u).sum(0)
+        x = np.concatenate([u[self.dropped], cross[self.extra] - self.k_hu_p @ k_u])
+        if self.index.shape[1]:
+            gathered = x[self.index]  # (N, width, Q)
+            correction = (gathered * (self.quadratic @ gathered)).sum(1)
+            mean = self.coefficients @ k_u + (self.linear[:, None, :] @ gathered)[:, 0]
+        else:
+            correction = np.zeros((n_targets, n_query))
+            mean = self.coefficients @ k_u
+        var = 1.0 - base[None] - correction
+        mean[~self.active] = 0.0
+        var[~self.active] = 1.0
+        return mean, np.clip(var, 0.0, 1.0)
+
+
+def _padded(owned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of ``owned`` (N, m), the positions of its True entries padded with 0 to a common width, and a mask."""
+    counts = owned.sum(1)
+    width = int(counts.max()) if owned.size else 0
+    mask = np.arange(width)[None, :] < counts[:, None]
+    positions = np.zeros((len(owned), width), dtype=np.int64)
+    positions[mask] = np.nonzero(owned)[1]
+    return positions, mask
+
+
+def _masked_inverse(blocks: np.ndarray, pair: np.ndarray) -> np.ndarray:
+    """Inverses of the (N, w, w) ``blocks`` restricted to the entries ``pair`` marks, zero elsewhere."""
+    width = blocks.shape[-1]
+    padding = ~np.diagonal(pair, axis1=1, axis2=2)  # (N, w): padded positions get a unit diagonal
+    filled = np.where(pair, blocks, 0.0) + padding[:, :, None] * np.eye(width)
+    return np.linalg.inv(filled) * pair

@@ -20,7 +20,10 @@ UNCERTAINTY_RADIUS = 0.1
 
 
 def metric_grid(size: int = GRID_SIZE) -> np.ndarray:
-    """(size * size, 2) centres of the cells of a regular grid over the unit square."""
+    """(size * size, 2) centres of the cells of a regular grid over the unit square, row-major with y as the row.
+
+    The metrics' grid (``GRID_SIZE``) and the rendered uncertainty map (``rendering.MAP_RESOLUTION``) both use it.
+    """
     centres = (np.arange(size) + 0.5) / size
     xx, yy = np.meshgrid(centres, centres, indexing="xy")
     return np.stack([xx.ravel(), yy.ravel()], axis=1)

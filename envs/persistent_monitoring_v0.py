@@ -113,7 +113,7 @@ from compass_sb3.envs.graph import (
 )
 from compass_sb3.envs.history import PooledHistory, to_dtype
 from compass_sb3.envs.metrics import belief_metrics, metric_grid
-from compass_sb3.envs.rendering import Scene, draw, map_grid
+from compass_sb3.envs.rendering import MAP_RESOLUTION, Scene, draw
 from compass_sb3.envs.targets import TargetRoutes
 from compass_sb3.validation import is_integer, is_real, require
 
@@ -128,6 +128,20 @@ WINDOW_LENGTH_SCALES = 2.0
 # Shortest-path distances to the nearest agent are clipped here (about the side of the square).
 AGENT_DISTANCE_CLIP = 1.0
 DETECTION_POSITIONS = ("target", "agent")
+# When agents sense: at the step's end (ours), every fixed distance of own travel, or every fixed time (see Sensing).
+SAMPLINGS = ("step_end", "travel", "clock")
+# The authors' code records a sample every 0.1 of travel (at unit speed, every 0.1 time units).
+AUTHORS_SAMPLE_SPACING = 0.1
+# The regime calibrated against the paper's Table I, training-free (docs/calibration.md): the authors' code's GP
+# (temporal length scale 3.0; window 1.993 length scales, where the Matern nu=1.5 correlation falls to 1%) and its
+# sensing (a sample every 0.1 of travel: at unit speed every 0.1 time units, for every agent, also while it waits).
+# ``parallel_env(**CALIBRATED_REGIME)`` gives it; it becomes the default when models retrained in it land.
+CALIBRATED_REGIME: dict[str, Any] = {
+    "time_length_scale": 3.0,
+    "window_length_scales": 1.993,
+    "sampling": "clock",
+    "sample_spacing": AUTHORS_SAMPLE_SPACING,
+}
 # Where the information gain is measured: over the graph's nodes (paper) or at the targets' true positions (ours).
 INFO_GAIN_SITES = ("nodes", "targets")
 # How the budget's last step ends an episode: a truncation (bootstrapped by learners) or a termination (not).
@@ -137,6 +151,8 @@ MISSION_ENDS = ("truncation", "termination")
 COMMUNICATIONS = ("shared", "positions", "none")
 # The paper's metrics in info["episode_metrics"] (which also holds "metric_steps", the steps they average over).
 EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
+# A clock instant this close (in units of sample_spacing) to a step's end still falls in the step.
+CLOCK_TOLERANCE = 1e-9
 # Node indices travel as int16 in the per-node neighbour table of the observation.
 MAX_NODES = np.iinfo(np.int16).max
 OBS_DTYPES = {"float16": np.float16, "float32": np.float32}
@@ -178,8 +194,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     :param space_length_scale: spatial length scale of the GP kernel (authors' code: 0.1)
     :param time_length_scale: temporal length scale of the GP kernel, time units (ours: 0.4)
     :param window_length_scales: rows older than this many temporal length scales are forgotten (ours: 2.0)
-    :param sample_spacing: None senses once per agent at the end of each step; a distance s senses every s of
-        travel along each agent's path, counted from its start node (the authors' code: 0.1; see Sensing)
+    :param sampling: when the agents sense: "step_end" (once, at the node each reaches, at the step's end; ours),
+        "travel" (every ``sample_spacing`` of each agent's own travel; a waiting agent senses nothing) or "clock"
+        (every ``sample_spacing`` time units, the same instants for all agents, moving or waiting; see Sensing)
+    :param sample_spacing: the distance (``"travel"``) or time (``"clock"``) between samples (authors' code: 0.1)
     :param mission_end: how the budget's last step ends an episode, "truncation" or "termination" (Episode end)
     :param communication: what an agent observes, the team's belief and positions ("shared"), its own measurements
         with the team's positions ("positions", ours) or only its own measurements and position ("none", the
@@ -215,7 +233,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         space_length_scale: float = 0.1,
         time_length_scale: float = 0.4,
         window_length_scales: float = WINDOW_LENGTH_SCALES,
-        sample_spacing: float | None = None,
+        sampling: str = "step_end",
+        sample_spacing: float = AUTHORS_SAMPLE_SPACING,
         mission_end: str = "truncation",
         communication: str = "shared",
         obs_dtype: str = "float16",
@@ -229,7 +248,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             pool_stride=pool_stride, horizon=horizon, reward_weights=reward_weights,
             detection_position=detection_position, info_gain_at=info_gain_at, space_length_scale=space_length_scale,
             time_length_scale=time_length_scale, window_length_scales=window_length_scales,
-            sample_spacing=sample_spacing, mission_end=mission_end, communication=communication,
+            sampling=sampling, sample_spacing=sample_spacing, mission_end=mission_end, communication=communication,
             obs_dtype=obs_dtype, track_metrics=track_metrics, render_mode=render_mode, render_target=render_target,
         )  # fmt: skip
         require("n_nodes", n_nodes, is_integer(n_nodes) and 3 <= n_nodes <= MAX_NODES,
@@ -259,9 +278,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "a number > 0")  # fmt: skip
         require("window_length_scales", window_length_scales,
                 is_real(window_length_scales) and window_length_scales > 0, "a number > 0")  # fmt: skip
-        require("sample_spacing", sample_spacing,
-                sample_spacing is None or (is_real(sample_spacing) and sample_spacing > 0),
-                "None or a number > 0")  # fmt: skip
+        require("sampling", sampling, sampling in SAMPLINGS, f"one of {SAMPLINGS}")
+        require("sample_spacing", sample_spacing, is_real(sample_spacing) and sample_spacing > 0, "a number > 0")
         require("mission_end", mission_end, mission_end in MISSION_ENDS, f"one of {MISSION_ENDS}")
         require("communication", communication, communication in COMMUNICATIONS, f"one of {COMMUNICATIONS}")
         require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
@@ -288,7 +306,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.space_length_scale = float(space_length_scale)
         self.time_length_scale = float(time_length_scale)
         self.window_length_scales = float(window_length_scales)
-        self.sample_spacing = None if sample_spacing is None else float(sample_spacing)
+        self.sampling = sampling
+        self.sample_spacing = float(sample_spacing)
         self.mission_end = mission_end
         self.communication = communication
         self.obs_dtype = obs_dtype
@@ -367,8 +386,10 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.steps = 0
         self.trajectories = [[int(v)] for v in self.agent_nodes]
         self.visits = np.zeros(self.n_targets, dtype=np.int64)
-        # Distance each agent has travelled since its last sample (sample_spacing); the start node is a sample.
+        # sampling="travel": distance each agent has travelled since its last sample (its start node is one);
+        # sampling="clock": the index k of the next sample instant k * sample_spacing (t = 0 is one).
         self._since_sample = np.zeros(self.n_agents)
+        self._next_instant = 1
         self._metric_sums = dict.fromkeys(("avg_unc", "jsd", "rmse"), 0.0)
         self._metric_steps = 0
         static = np.concatenate([self.graph.positions, self.graph.laplacian_encoding, np.zeros((self.n_nodes, 1))], 1)
@@ -565,30 +586,42 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where and when the agents sense in this step: owner agent (S,), positions (S, 2), times (S,).
 
-        Without ``sample_spacing`` every agent senses once, at its node at the step's end (at reset, at its start
-        node). With it, agent m senses every ``sample_spacing`` of travel: at the distances ``d`` along its edge where
-        its travelled distance since the episode began is a multiple of the spacing, at the point ``d / L`` of the way
-        along the edge and at the time ``start_time + d`` (unit speed); an agent that waits at its node senses nothing.
-        Samples are ordered by time, and at equal times by node index (agents sharing a node make one row).
+        - ``"step_end"``: every agent once, at its node at the step's end (at reset, at its start node).
+        - ``"travel"``: agent m senses wherever its travelled distance since the episode began is a multiple of
+          ``sample_spacing``: at distance ``d`` along its edge of length L, at the point ``d / L`` of the way, at time
+          ``start_time + d`` (unit speed); an agent that has arrived and waits senses nothing.
+        - ``"clock"``: every agent senses at each instant ``k * sample_spacing`` of the step, where it is then: on
+          its edge at the point ``(tau - start_time) / L`` of the way, or at its new node once it has arrived.
+
+        At reset every agent senses at its start node at t = 0. Samples are ordered by time, and at equal times by
+        node index (agents sharing a place make one row).
         """
-        if origins is None or self.sample_spacing is None:
+        if origins is None or self.sampling == "step_end":
             agents = np.argsort(self.agent_nodes, kind="stable")
             return agents, self.graph.positions[self.agent_nodes[agents]], np.full(self.n_agents, self.time)
         assert move_lengths is not None  # given with origins
         spacing = self.sample_spacing
-        reach = self._since_sample + move_lengths
-        counts = np.floor(reach / spacing).astype(np.int64)
-        owner = np.repeat(np.arange(self.n_agents), counts)
-        # the k-th sample of agent m lies k * spacing - (distance since its last sample) along its edge
-        k = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + 1
-        along = k * spacing - self._since_sample[owner]
-        self._since_sample = reach - counts * spacing
+        if self.sampling == "clock":
+            last = int(np.floor(self.time / spacing + CLOCK_TOLERANCE))
+            instants = spacing * np.arange(self._next_instant, last + 1)
+            self._next_instant = max(self._next_instant, last + 1)
+            owner = np.tile(np.arange(self.n_agents), len(instants))
+            times = np.repeat(instants, self.n_agents)
+            along = np.minimum(times - start_time, move_lengths[owner])
+        else:
+            reach = self._since_sample + move_lengths
+            counts = np.floor(reach / spacing).astype(np.int64)
+            owner = np.repeat(np.arange(self.n_agents), counts)
+            # the k-th sample of agent m lies k * spacing - (distance since its last sample) along its edge
+            k = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + 1
+            along = k * spacing - self._since_sample[owner]
+            self._since_sample = reach - counts * spacing
+            times = start_time + along
         start_xy = self.graph.positions[origins[owner]]
         end_xy = self.graph.positions[self.agent_nodes[owner]]
         fraction = along / move_lengths[owner]
         xy = start_xy + fraction[:, None] * (end_xy - start_xy)
-        times = start_time + along
-        order = np.argsort(times, kind="stable")
+        order = np.lexsort((self.agent_nodes[owner], times))
         return owner[order], xy[order], times[order]
 
     def _observation_rows(
@@ -705,7 +738,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
 
     def scene(self) -> Scene:
         """What a picture of the current step shows (see ``compass_sb3.envs.rendering``)."""
-        grid = map_grid()
+        grid = metric_grid(MAP_RESOLUTION)
         _, var = self._belief.predict(grid, self.time)
         std = np.sqrt(var)
         shown = std.mean(0) if self.render_target is None else std[self.render_target]

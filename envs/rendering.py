@@ -13,7 +13,7 @@ import numpy as np
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-# Resolution of the uncertainty map drawn under the graph.
+# Resolution of the uncertainty map drawn under the graph (its points: ``metrics.metric_grid(MAP_RESOLUTION)``).
 MAP_RESOLUTION = 60
 AGENT_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink")
 
@@ -40,13 +40,6 @@ class Scene:
     uncertainty: np.ndarray
     sensing_radius: float
     title: str
-
-
-def map_grid(resolution: int = MAP_RESOLUTION) -> np.ndarray:
-    """(R * R, 2) points of the uncertainty map, row-major with y as the row."""
-    axis = (np.arange(resolution) + 0.5) / resolution
-    xx, yy = np.meshgrid(axis, axis, indexing="xy")
-    return np.stack([xx.ravel(), yy.ravel()], axis=1)
 
 
 def draw(scene: Scene, figure: Figure | None = None) -> np.ndarray:

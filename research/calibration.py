@@ -37,27 +37,30 @@ METRIC_LABELS = {"avg_unc": "Avg Unc", "jsd": "Avg JSD", "min_visits": "Min Visi
 DEFAULT_CELL = (200, 3)
 
 # The candidates: env keywords and where each comes from (docs/calibration.md).
+AUTHORS_GP = {"time_length_scale": 3.0, "window_length_scales": 1.993}
 CANDIDATES: dict[str, tuple[dict[str, object], str]] = {
     "today": ({}, "today's defaults: temporal length scale 0.4, window 2 length scales, one sample per step"),
     "authors_gp": (
-        {"time_length_scale": 3.0, "window_length_scales": 1.993},
-        "the authors' GP: temporal length scale 3.0, window 1.993 length scales (5.979), one sample per step",
+        AUTHORS_GP,
+        "the authors' GP: temporal length scale 3.0, window 1.993 length scales (5.979); one sample per step",
     ),
-    "authors_sensing": (
-        {"time_length_scale": 3.0, "window_length_scales": 1.993, "sample_spacing": 0.1},
-        "the authors' GP and sensing: a sample every 0.1 of travel",
+    "travel": (
+        {**AUTHORS_GP, "sampling": "travel", "sample_spacing": 0.1},
+        "the authors' GP; a sample every 0.1 of each agent's own travel, none while it waits (the authors' code,"
+        " single-agent; this grid ran at commit 6f6e3a5 as `sample_spacing:0.1`, the keyword's first form)",
     ),
-    "authors_sensing_slow": (
-        {"time_length_scale": 3.0, "window_length_scales": 1.993, "sample_spacing": 0.1, "target_speed": 0.05},
-        "the authors' GP, sensing and evaluation target speed (1/20 of the agents')",
+    "clock": (
+        {**AUTHORS_GP, "sampling": "clock", "sample_spacing": 0.1},
+        "the authors' GP; every agent senses every 0.1 time units (0.1 of travel while moving, as the authors'"
+        " code), also while it waits at its node for the step to end",
     ),
-    "authors_sensing_at_agent": (
-        {"time_length_scale": 3.0, "window_length_scales": 1.993, "sample_spacing": 0.1, "detection_position": "agent"},
-        "the authors' GP and sensing, detections recorded at the agent (the paper's literal wording)",
+    "clock_slow": (
+        {**AUTHORS_GP, "sampling": "clock", "sample_spacing": 0.1, "target_speed": 0.05},
+        "as `clock`, with the authors' evaluation target speed (1/20 of the agents')",
     ),
-    "authors_sensing_fine": (
-        {"time_length_scale": 3.0, "window_length_scales": 1.993, "sample_spacing": 0.05},
-        "the authors' GP, a sample every 0.05 of travel (half the authors' spacing)",
+    "clock_at_agent": (
+        {**AUTHORS_GP, "sampling": "clock", "sample_spacing": 0.1, "detection_position": "agent"},
+        "as `clock`, with detections recorded at the agent (the paper's literal wording)",
     ),
 }
 

@@ -115,7 +115,9 @@ def test_forget_before_equals_never_having_seen_the_rows():
     np.testing.assert_array_equal(beliefs.rows, fresh.rows)
     np.testing.assert_array_equal(beliefs.member, fresh.member)
     np.testing.assert_array_equal(beliefs.values, fresh.values)
-    np.testing.assert_allclose(beliefs.precision, fresh.precision, atol=1e-8 * np.abs(fresh.precision).max())
+    np.testing.assert_array_equal(beliefs.shared, fresh.shared)
+    scale = np.abs(fresh.shared_precision).max()
+    np.testing.assert_allclose(beliefs.shared_precision, fresh.shared_precision, atol=1e-8 * scale)
     xy = rng.random((40, 2))
     for got, want in zip(beliefs.predict(xy, t), fresh.predict(xy, t), strict=True):
         np.testing.assert_allclose(got, want, atol=1e-9)
@@ -128,7 +130,7 @@ def test_forget_before_keeps_everything_when_nothing_is_old():
     before = copy.deepcopy(beliefs)
     beliefs.forget_before(0.5)
     np.testing.assert_array_equal(beliefs.rows, before.rows)
-    np.testing.assert_array_equal(beliefs.precision, before.precision)
+    np.testing.assert_array_equal(beliefs.shared_precision, before.shared_precision)
 
 
 def test_rows_forgotten_then_new_rows_match_sklearn():
@@ -138,7 +140,7 @@ def test_rows_forgotten_then_new_rows_match_sklearn():
     beliefs.add(*random_batch(rng, 0.0))
     beliefs.forget_before(10.0)  # everything
     assert beliefs.n_rows == 0
-    assert beliefs.precision.shape == (N_TARGETS, 0, 0)
+    assert beliefs.shared_precision.shape == (0, 0)
     for k in range(5):
         beliefs.add(*random_batch(rng, 10.0 + 0.2 * k))
     compare_with_sklearn(beliefs, rng, 11.0)
@@ -154,22 +156,29 @@ def test_incremental_precision_matches_refit_after_500_steps():
         t = rows[-1, 2] + rng.uniform(0.0, 0.05)
         beliefs.forget_before(t - WINDOW)
         # Every step: an error in the inverse lives only as long as the rows it concerns stay in the window.
-        reference = np.linalg.inv(beliefs._own_block(beliefs.rows, beliefs.member))
+        reference = np.linalg.inv(shared_covariance(beliefs))
         scale = max(1.0, np.abs(reference).max())
-        np.testing.assert_allclose(beliefs.precision, reference, rtol=0, atol=1e-8 * scale, err_msg=f"step {step}")
+        np.testing.assert_allclose(beliefs.shared_precision, reference, rtol=0, atol=1e-8 * scale, err_msg=f"{step}")
     assert beliefs._updates > 500  # every add and every effective forget counts
     xy = rng.random((30, 2))
     mean, var = beliefs.predict(xy, t)
-    incremental = beliefs.precision.copy()
+    incremental = beliefs.shared_precision.copy()
     beliefs.refit()
-    np.testing.assert_allclose(incremental, beliefs.precision, rtol=0, atol=1e-8 * np.abs(beliefs.precision).max())
+    scale = np.abs(beliefs.shared_precision).max()
+    np.testing.assert_allclose(incremental, beliefs.shared_precision, rtol=0, atol=1e-8 * scale)
     mean_ref, var_ref = beliefs.predict(xy, t)
     np.testing.assert_allclose(mean, mean_ref, atol=1e-8)
     np.testing.assert_allclose(var, var_ref, atol=1e-8)
 
 
-def test_precision_inverts_the_documented_masked_covariance():
-    """P_j K~_j = I with K~_j = M_j (K + jitter I) M_j + (I - M_j), K from scikit-learn's Matern kernel."""
+def shared_covariance(beliefs: TargetBeliefs) -> np.ndarray:
+    """The jittered kernel matrix of the shared rows, from scikit-learn's Matern kernel."""
+    rows = beliefs.rows[beliefs.shared]
+    return Matern(length_scale=[LS, LS, LT], nu=1.5)(rows) + JITTER * np.eye(len(rows))
+
+
+def test_shared_precision_inverts_the_shared_rows_covariance():
+    """P (K_UU + jitter I) = I, U the rows that belong to at least half the targets."""
     rng = np.random.default_rng(7)
     beliefs = make_beliefs()
     t = 0.0
@@ -177,13 +186,34 @@ def test_precision_inverts_the_documented_masked_covariance():
         batch = random_batch(rng, t)
         beliefs.add(*batch)
         t = batch[0][-1, 2] + 0.03
-    kernel = Matern(length_scale=[LS, LS, LT], nu=1.5)(beliefs.rows) + JITTER * np.eye(beliefs.n_rows)
-    for j in range(N_TARGETS):
-        m = np.diag(beliefs.member[j].astype(float))
-        covariance = m @ kernel @ m + np.eye(beliefs.n_rows) - m
-        np.testing.assert_allclose(beliefs.precision[j] @ covariance, np.eye(beliefs.n_rows), atol=1e-7)
-        # Non-member rows carry no weight in the posterior mean.
-        assert np.all(beliefs.alpha[j][~beliefs.member[j]] == 0)
+    np.testing.assert_array_equal(beliefs.shared, 2 * beliefs.member.sum(0) >= N_TARGETS)
+    assert 0 < beliefs.shared.sum() < beliefs.n_rows  # both kinds of rows occur
+    np.testing.assert_allclose(beliefs.shared_precision @ shared_covariance(beliefs), np.eye(beliefs.shared.sum()),
+                               atol=1e-7)  # fmt: skip
+
+
+def test_detection_like_tables_match_sklearn():
+    """Tables shaped like the env's (misses shared by most targets, a few detection rows each) match scikit-learn."""
+    rng = np.random.default_rng(15)
+    beliefs = make_beliefs()
+    beliefs.set_query_points(rng.random((25, 2)))
+    t = 0.0
+    for _ in range(20):
+        n = int(rng.integers(1, 4))
+        misses = np.column_stack([rng.random((n, 2)), np.full(n, t)])
+        detected = rng.random((N_TARGETS, n)) < 0.15
+        seen = np.flatnonzero(detected.any(1))
+        hits = np.column_stack([rng.random((len(seen), 2)), np.full(len(seen), t)])
+        member = np.zeros((N_TARGETS, n + len(seen)), dtype=bool)
+        member[:, :n] = ~detected
+        member[seen, n + np.arange(len(seen))] = True
+        values = np.zeros(member.shape)
+        values[seen, n + np.arange(len(seen))] = 1.0
+        beliefs.add(np.vstack([misses, hits]), values, member)
+        t += 0.05
+        beliefs.forget_before(t - WINDOW)
+    assert (~beliefs.shared).any() and (~beliefs.member[:, beliefs.shared]).any()  # both kinds of fold occur
+    compare_with_sklearn(beliefs, rng, t)
 
 
 def test_matern32_equals_sklearn_kernel():
@@ -275,4 +305,4 @@ def test_add_of_no_rows_changes_nothing():
     before = copy.deepcopy(beliefs)
     beliefs.add(np.empty((0, 3)), np.empty((N_TARGETS, 0)), np.empty((N_TARGETS, 0), dtype=bool))
     np.testing.assert_array_equal(beliefs.rows, before.rows)
-    np.testing.assert_array_equal(beliefs.precision, before.precision)
+    np.testing.assert_array_equal(beliefs.shared_precision, before.shared_precision)

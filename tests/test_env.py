@@ -409,7 +409,7 @@ def _snapshot(env) -> dict:
         "trajectories": copy.deepcopy(env.trajectories),
         "visits": env.visits.copy(),
         "rows": env._belief.rows.copy(),
-        "precision": env._belief.precision.copy(),
+        "shared_precision": env._belief.shared_precision.copy(),
         "state": env.state().copy(),
     }
 
@@ -871,7 +871,7 @@ def test_agents_sharing_a_node_make_one_observation():
     np.testing.assert_array_equal(env.agent_nodes, [meeting, meeting])
     belief = env._belief
     assert (belief.rows[:, 2] == env.time).sum() == 1  # duplicate GP inputs would make the kernel singular
-    assert np.isfinite(belief.precision).all() and np.isfinite(rewards["agent_0"])
+    assert np.isfinite(belief.shared_precision).all() and np.isfinite(rewards["agent_0"])
     for obs in observations.values():
         presence = obs["node_history"][:, -1, -1]
         assert presence[meeting] == 1.0 and presence.sum() == 1.0
@@ -909,7 +909,7 @@ def _check_mission_step(env, observations, rewards, infos, stamps: list[float]) 
     # Each observation time adds miss rows at the (distinct) agent nodes plus at most one hit row per target.
     in_window = sum(1 for s in stamps if s >= env.time - belief.window)
     assert n <= (env.n_agents + env.n_targets) * in_window
-    assert belief.precision.shape == (env.n_targets, n, n)
+    assert belief.shared_precision.shape == (belief.shared.sum(),) * 2
     assert belief.values.shape == belief.member.shape == (env.n_targets, n)
     assert belief._row_query_sq_dist.shape == (n, env.n_nodes)
     return n
@@ -998,3 +998,70 @@ def test_agents_ending_on_one_node_pay_the_full_coverage_penalty():
     _, _, _, _, infos = env.step(actions)
     # The first agent pays its redundancy, the second (same node, nothing new) pays 1.
     assert infos["agent_0"]["coverage_penalty"] == pytest.approx((first_redundancy + 1.0) / 2)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"sampling": "often"}, "sampling must be one of"),
+        ({"sample_spacing": 0.0}, "sample_spacing must be a number > 0"),
+        ({"window_length_scales": -1.0}, "window_length_scales must be a number > 0"),
+    ],
+)
+def test_sensing_and_window_keywords_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make_env(**kwargs)
+
+
+@pytest.mark.parametrize("sampling", ["travel", "clock"])
+def test_samples_lie_on_the_travelled_edges_at_their_times(sampling):
+    env = make_env(sampling=sampling, sample_spacing=0.03, detection_position="agent", time_length_scale=3.0)
+    rng = np.random.default_rng(4)
+    observations, _ = env.reset(seed=2)
+    assert np.all(env._belief.rows[:, 2] == 0.0)  # at reset: every agent at its start node, t = 0
+    travelled = np.zeros(env.n_agents)
+    n_rows = env._belief.n_rows
+    for _ in range(8):
+        origins, start_time = env.agent_nodes.copy(), env.time
+        observations, *_ = env.step(masked_actions(rng, observations))
+        p0, p1 = env.graph.positions[origins], env.graph.positions[env.agent_nodes]
+        lengths = np.linalg.norm(p1 - p0, axis=1)
+        new_rows = env._belief.rows[n_rows:]
+        n_rows = env._belief.n_rows
+        assert np.all(np.diff(new_rows[:, 2]) >= 0) and np.all(new_rows[:, 2] > start_time)
+        assert np.all(new_rows[:, 2] <= env.time + 1e-12)
+        for x, y, t in new_rows:
+            along = np.minimum(t - start_time, lengths)
+            on_edge = p0 + (along / lengths)[:, None] * (p1 - p0)
+            assert np.linalg.norm(on_edge - [x, y], axis=1).min() < 1e-9  # some agent is there at time t
+        if sampling == "clock":
+            np.testing.assert_allclose(new_rows[:, 2] / 0.03, np.round(new_rows[:, 2] / 0.03), atol=1e-9)
+        travelled += lengths
+    if sampling == "travel":  # one sample per spacing of travel, plus the start (agents on distinct places)
+        assert env._belief.n_rows <= int(np.floor(travelled / 0.03).sum()) + env.n_agents
+
+
+def test_clock_sampling_counts_a_visit_per_instant_and_matches_sklearn():
+    env = make_env(sampling="clock", sample_spacing=0.05, time_length_scale=3.0, window_length_scales=1.993,
+                   sensing_radius=0.3, obs_dtype="float32", pool_stride=1)  # fmt: skip
+    rng = np.random.default_rng(5)
+    observations, _ = env.reset(seed=3)
+    for _ in range(6):
+        observations, *_ = env.step(masked_actions(rng, observations))
+    belief = env._belief
+    detection_times = [np.unique(belief.rows[belief.values[j] == 1.0][:, 2]) for j in range(env.n_targets)]
+    np.testing.assert_array_equal(env.visits, [len(times) for times in detection_times])
+    assert env.visits.sum() > env.n_targets  # several instants per step see targets
+    n = env.n_targets
+    mean_now, std_now = _sklearn_belief(env, env.time)
+    frame = observations["agent_0"]["node_history"][:, -1]
+    np.testing.assert_allclose(frame[:, :n], mean_now.T, atol=1e-5)
+    np.testing.assert_allclose(frame[:, n : 2 * n], std_now.T, atol=1e-5)
+
+
+def test_calibrated_regime_is_a_valid_setting_with_default_keywords_unchanged():
+    env = persistent_monitoring_v0.parallel_env(**persistent_monitoring_v0.CALIBRATED_REGIME)
+    observations, _ = env.reset(seed=0)
+    assert all(env.observation_space(agent).contains(obs) for agent, obs in observations.items())
+    default = persistent_monitoring_v0.parallel_env()
+    assert (default.sampling, default.time_length_scale, default.window_length_scales) == ("step_end", 0.4, 2.0)

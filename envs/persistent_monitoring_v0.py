@@ -31,10 +31,13 @@ earlier wait at their new node until it ends. Targets move, and the observations
 end of the step. There is no "stay" action (the paper's action set is the neighbour set).
 
 ## Sensing and belief
-An agent detects a target within `sensing_radius` of its node. With `detection_position="target"` (default, as the
+An agent detects a target within `sensing_radius` of where it senses: at its node at the end of each step
+(`sampling="step_end"`, default), every `sample_spacing` of its own travel (`"travel"`), or every `sample_spacing` time
+units wherever it is, moving or waiting (`"clock"`); each sample is stamped with its own time, and a visit is an
+instant at which some agent detects the target. With `detection_position="target"` (default, as the
 authors' code) a detection is recorded as y = 1 at the target's position and a miss as y = 0 at the agent's node;
-with `"agent"` (the paper's literal wording) both are recorded at the agent's node. Rows older than `2 *
-time_length_scale` are forgotten. GP: Matérn nu = 1.5, length scales (`space_length_scale`, `space_length_scale`,
+with `"agent"` (the paper's literal wording) both are recorded at the agent's node. Rows older than
+`window_length_scales * time_length_scale` are forgotten. `CALIBRATED_REGIME` holds the authors' GP and sensing. GP: Matérn nu = 1.5, length scales (`space_length_scale`, `space_length_scale`,
 `time_length_scale`), prior variance 1, jitter 1e-6.
 
 ## Observations (per agent, a Dict)

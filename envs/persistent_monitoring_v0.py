@@ -37,7 +37,8 @@ units wherever it is, moving or waiting (`"clock"`); each sample is stamped with
 instant at which some agent detects the target. With `detection_position="target"` (default, as the
 authors' code) a detection is recorded as y = 1 at the target's position and a miss as y = 0 at the agent's node;
 with `"agent"` (the paper's literal wording) both are recorded at the agent's node. Rows older than
-`window_length_scales * time_length_scale` are forgotten. `CALIBRATED_REGIME` holds the authors' GP and sensing. GP: Matérn nu = 1.5, length scales (`space_length_scale`, `space_length_scale`,
+`window_length_scales * time_length_scale` are forgotten. `CALIBRATED_REGIME` holds the authors' GP and sensing.
+GP: Matérn nu = 1.5, length scales (`space_length_scale`, `space_length_scale`,
 `time_length_scale`), prior variance 1, jitter 1e-6.
 
 ## Observations (per agent, a Dict)

@@ -1,15 +1,18 @@
-"""Process-wide settings for training and evaluating on a few CPU cores: BLAS threads and glibc's malloc.
+"""Process-wide settings for training and evaluating on a few CPU cores: BLAS threads, glibc's malloc, orphans.
 
-``compass train`` applies both at start; the worker processes of ``compass eval`` and of ``make_vec_env`` limit BLAS
-threads. A training script of your own can call them first. Each leaves the setting alone where the user has set the
-matching environment variables.
+``compass train`` applies the first two at start; the worker processes of ``compass eval`` and of ``make_vec_env``
+limit BLAS threads and end with the main process (:func:`end_with_process`), so a main process killed with SIGKILL
+leaves no orphans. A training script of your own can call them first. The first two leave the setting alone where
+the user has set the matching environment variables.
 """
 
 from __future__ import annotations
 
 import ctypes
 import os
+import select
 import sys
+import threading
 
 from threadpoolctl import threadpool_limits
 
@@ -52,3 +55,33 @@ def keep_freed_memory() -> None:
     if mallopt is not None:
         mallopt(M_MMAP_MAX, 0)
         mallopt(M_TRIM_THRESHOLD, KEPT_FREE_HEAP_BYTES)
+
+
+def end_with_process(pid: int) -> None:
+    """End this process as soon as process ``pid`` ends, even by SIGKILL (Linux: a daemon thread waits on its pidfd).
+
+    A pool worker blocked on its task queue never learns that the main process died, and a forkserver's workers keep
+    the forkserver (their parent) alive, so the parent-death signal would never come: the worker watches the main
+    process itself. A no-op where ``os.pidfd_open`` is missing.
+    """
+    if not hasattr(os, "pidfd_open"):
+        return
+    try:
+        descriptor = os.pidfd_open(pid)
+    except ProcessLookupError:  # it ended already
+        os._exit(1)
+    threading.Thread(target=_exit_when_readable, args=(descriptor,), name="end-with-main", daemon=True).start()
+
+
+def _exit_when_readable(descriptor: int) -> None:
+    select.select([descriptor], [], [])  # a pidfd turns readable when its process ends
+    os._exit(1)
+
+
+def init_worker(main_pid: int) -> None:
+    """What every worker process of compass_sb3 runs first: one BLAS thread, and an end with the main process.
+
+    :param main_pid: the process whose end ends this one (the one that made the pool)
+    """
+    end_with_process(main_pid)
+    limit_blas_threads()

@@ -23,7 +23,7 @@ from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
 from compass_sb3.evaluation.methods import is_method_name
 from compass_sb3.evaluation.play import KEY_COLUMNS, RESULT_COLUMNS, RunSpec, evaluate_run, spec_fields
 from compass_sb3.files import write_text_atomic
-from compass_sb3.process import limit_blas_threads
+from compass_sb3.process import init_worker
 
 RUNS_FILE = "runs.csv"
 ERRORS_FILE = "errors.csv"
@@ -103,12 +103,13 @@ def append_row(path: Path, row: Mapping[str, Any], columns: tuple[str, ...]) -> 
 
 def worker_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     """The default Executor: processes that run the episodes; they share the cores, so each runs one BLAS thread
-    (:func:`compass_sb3.process.limit_blas_threads`; measured in docs/benchmarks.md).
+    (:func:`compass_sb3.process.limit_blas_threads`; measured in docs/benchmarks.md), and each ends with its parent
+    (a killed ``compass eval`` leaves no worker behind).
 
     :param workers: worker processes
     """
     context = multiprocessing.get_context("forkserver")
-    return concurrent.futures.ProcessPoolExecutor(workers, context, initializer=limit_blas_threads)
+    return concurrent.futures.ProcessPoolExecutor(workers, context, initializer=init_worker, initargs=(os.getpid(),))
 
 
 def run_all(

@@ -1,0 +1,77 @@
+"""A killed main process leaves no orphans: ``compass eval``'s workers, forkserver and resource tracker end with it."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc; parent-death is Linux's")
+
+
+def children_of() -> dict[int, list[int]]:
+    """Every live process's children, from /proc."""
+    tree: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if fields[0] != "Z":  # a zombie is gone, waiting to be reaped
+            tree.setdefault(int(fields[1]), []).append(int(entry.name))
+    return tree
+
+
+def descendants(pid: int) -> set[int]:
+    tree, found, stack = children_of(), set(), [pid]
+    while stack:
+        for child in tree.get(stack.pop(), []):
+            found.add(child)
+            stack.append(child)
+    return found
+
+
+def alive(pids: set[int]) -> set[int]:
+    live = set()
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            live.add(pid)
+    return live
+
+
+def wait_for(condition, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.2)
+    return condition()
+
+
+def test_sigkill_of_compass_eval_leaves_no_worker_behind(tmp_path):
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "compass_sb3.evaluation", "--methods", "random", "auction", "--nodes", "100",
+               "--agents", "3", "--default-setting", "100", "3", "--runs", "200", "--workers", "2", "--no-progress",
+               "--out", str(out)]  # fmt: skip
+    main = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        runs = out / "runs.csv"
+        assert wait_for(lambda: runs.is_file() and len(runs.read_text().splitlines()) > 2, 120), "no run finished"
+        helpers = descendants(main.pid)
+        assert len(helpers) >= 3, helpers  # two workers and the forkserver, at least
+        os.kill(main.pid, signal.SIGKILL)
+        main.wait()
+        assert wait_for(lambda: not alive(helpers), 10), f"still running after 10 s: {alive(helpers)}"
+    finally:
+        for pid in alive(descendants(main.pid) | locals().get("helpers", set())):
+            os.kill(pid, signal.SIGKILL)

@@ -26,7 +26,7 @@ from compass_sb3.curriculum import TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
 from compass_sb3.registration import ENV_IDS, check_env_kwargs, env_constructor, resolve_env_kwargs
-from compass_sb3.validation import is_integer
+from compass_sb3.validation import MAX_SEED, is_integer
 from compass_sb3.vec_env import make_vec_env
 from compass_sb3.zoo import Hyperparameters, algorithm, load_hyperparameters
 
@@ -35,8 +35,6 @@ DEFAULT_CONFIG = Path(str(importlib.resources.files("compass_sb3.zoo_configs") /
 # Evaluation episodes and the belief picture use seeds this far from the training seed (whose copies use seed + e).
 EVAL_SEED_OFFSET = 10_000
 IMAGE_SEED_OFFSET = 20_000
-# Seeds are drawn from [0, MAX_SEED] when none is given (numpy's and torch's seeds take 32-bit values).
-MAX_SEED = 2**31 - 2
 
 
 @dataclass

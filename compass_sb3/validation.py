@@ -10,6 +10,10 @@ from typing import Any
 
 import numpy as np
 
+# The largest seed a run may use: numpy's legacy and torch's seeds are taken as 32-bit values, and a few offsets are
+# added to a run's seed (evaluation and picture episodes), so the seeds given stay below 2**31.
+MAX_SEED = 2**31 - 2
+
 
 def is_integer(value: Any) -> bool:
     """Whether ``value`` is a Python or numpy integer (not a bool)."""

@@ -399,9 +399,9 @@ def test_overrides_without_a_colon_are_refused(tmp_path, flag):
 
 @pytest.mark.parametrize(
     "main, flag",
-    [(train_main, "--eval-episodes"), (train_main, "--n-trials"), (train_main, "--n-jobs"),
-     (train_main, "--n-evaluations"), (enjoy_main, "-n/--n-episodes"), (demo.main, "-n/--n-timesteps"),
-     (demo.main, "--runs"), (demo.main, "--model-runs")],
+    [(train_main, "-n/--n-timesteps"), (train_main, "--eval-episodes"), (train_main, "--n-trials"),
+     (train_main, "--n-jobs"), (train_main, "--n-evaluations"), (enjoy_main, "-n/--n-episodes"),
+     (demo.main, "-n/--n-timesteps"), (demo.main, "--runs"), (demo.main, "--model-runs")],
 )  # fmt: skip
 def test_counts_below_one_are_refused_by_the_parser(main, flag, capsys):
     with pytest.raises(SystemExit) as error:
@@ -433,6 +433,18 @@ def test_folders_that_are_files_are_named(trained, tmp_path):
     logs = str(trained / "logs")
     message = system_exit_message(["--env", TINY, "-f", logs, "-o", str(tmp_path / "file")], enjoy_main)
     assert message == f"compass enjoy: error: -o/--output-folder: {tmp_path / 'file'} is a file, not a folder"
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [(["--seed", "-7"], "--seed must be an integer from 0 to 2147483646, got -7"),
+     (["--verbose", "9"], "argument --verbose: invalid choice: 9")],
+)  # fmt: skip
+def test_out_of_range_flags_are_refused_not_replaced(tmp_path, flags, message, capsys):
+    with pytest.raises(SystemExit) as error:
+        train_main([*train_args(tmp_path), *flags])
+    assert message in str(error.value) + capsys.readouterr().err
+    assert not (tmp_path / "logs").exists()
 
 
 def test_i_with_a_missing_model_is_refused(tmp_path):

@@ -58,6 +58,10 @@ def test_plan_runs_gives_common_random_numbers_and_more_runs_at_the_default_sett
     "change, message",
     [
         (dict(runs=0), "--runs must be an integer >= 1, got 0"),
+        (dict(seed=-5), "--seed must be an integer >= 0, got -5"),
+        (dict(seed=2**31 - 4), "--seed must be an integer from 0 to 2147483643 (run r uses seed + r"),
+        (dict(out=Path("/dev/null")), "--out: /dev/null is a file, not a folder"),
+        (dict(env_kwargs={"nodes": 30}), "--env-kwargs: ['nodes'] are not keywords of persistent_monitoring_v0"),
         (dict(workers=0), "--workers must be an integer >= 1, got 0"),
         (dict(fig3_runs=-1), "--fig3-runs must be an integer >= 0, got -1"),
         (dict(budget=2.5), "--budget must be an integer, got 2.5"),

@@ -21,8 +21,8 @@ from compass_sb3.evaluation.methods import (
     learned_methods,
 )
 from compass_sb3.evaluation.play import RunSpec
-from compass_sb3.registration import PAPER_SETTING
-from compass_sb3.validation import is_integer
+from compass_sb3.registration import PAPER_SETTING, check_env_kwargs
+from compass_sb3.validation import MAX_SEED, is_integer
 
 # The paper's evaluation grid (Section V-B, Table I): K x M; its default setting is PAPER_SETTING's.
 PAPER_NODES = (100, 200, 400)
@@ -98,10 +98,18 @@ class EvaluationPlan:
                 raise ValueError(f"{flag} must be one or more integers, got {list(values)}")
         for flag, value, least in (("--targets", self.n_targets, None), ("--budget", self.budget, None),
                                    ("--runs", self.runs, 1), ("--fig3-runs", self.fig3_runs, 0),
-                                   ("--seed", self.seed, None), ("--workers", self.workers, 1)):  # fmt: skip
+                                   ("--seed", self.seed, 0), ("--workers", self.workers, 1)):  # fmt: skip
             if not is_integer(value) or (least is not None and value < least):
                 bound = f" >= {least}" if least is not None else ""
                 raise ValueError(f"{flag} must be an integer{bound}, got {value!r}")
+        last_seed = self.seed + max(self.runs, self.fig3_runs)
+        if last_seed > MAX_SEED:
+            raise ValueError(
+                f"--seed must be an integer from 0 to {MAX_SEED - max(self.runs, self.fig3_runs)} (run r uses seed + r,"
+                f" at most {MAX_SEED}), got {self.seed}"
+            )
+        if self.out.exists() and not self.out.is_dir():
+            raise ValueError(f"--out: {self.out} is a file, not a folder")
         listed: tuple[tuple[str, Sequence[Any]], ...] = (
             ("--methods", self.methods),
             ("--nodes", self.nodes),
@@ -124,6 +132,7 @@ class EvaluationPlan:
             raise ValueError(
                 f"--env-kwargs: {reserved} are set by the evaluation (--nodes, --agents, --targets, --budget)"
             )
+        check_env_kwargs(self.env_kwargs, "--env-kwargs")
         unknown = [m for m in self.methods if not is_method_name(m)]
         if unknown:
             raise ValueError(

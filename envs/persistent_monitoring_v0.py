@@ -91,12 +91,19 @@ The last step's `info` holds `episode_metrics` (Avg Unc, JSD, RMSE, Min/Avg Visi
 every step's info also holds that step's `metrics`, and the episode values average over all steps. Without it the
 grid metrics of `episode_metrics` come from the final step alone (`metric_steps` says how many steps they average).
 
+## Limits and API edges
+Every keyword has a range that keeps the arithmetic finite and the memory bounded (docs/environment.md, Limits);
+outside it construction raises one ``ValueError`` line. Methods that read an episode raise ``RuntimeError`` before
+``reset``; a bad action raises one ``ValueError`` line (in the AEC env at the agent's own step); observation arrays
+and ``state()`` are read-only.
+
 ## Arguments
 See :class:`PersistentMonitoringEnv`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import gymnasium
@@ -104,7 +111,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle, seeding
 from pettingzoo import AECEnv, ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from compass_sb3.envs.belief import GP_JITTER, TargetBeliefs
 from compass_sb3.envs.graph import (
@@ -118,7 +126,7 @@ from compass_sb3.envs.graph import (
 from compass_sb3.envs.history import PooledHistory, to_dtype
 from compass_sb3.envs.metrics import belief_metrics, metric_grid
 from compass_sb3.envs.rendering import MAP_RESOLUTION, Scene, draw
-from compass_sb3.envs.targets import TargetRoutes
+from compass_sb3.envs.targets import ARC_STEP, TargetRoutes
 from compass_sb3.validation import is_integer, is_real, require
 
 if TYPE_CHECKING:
@@ -157,8 +165,34 @@ COMMUNICATIONS = ("shared", "positions", "none")
 EPISODE_METRICS = ("avg_unc", "jsd", "rmse", "min_visits", "avg_visits")
 # A clock instant this close (in units of sample_spacing) to a step's end still falls in the step.
 CLOCK_TOLERANCE = 1e-9
-# Node indices travel as int16 in the per-node neighbour table of the observation.
-MAX_NODES = np.iinfo(np.int16).max
+# Limits of the keywords (docs/environment.md, Limits), each with its reason.
+# The largest graph: every reset builds dense K x K matrices (adjacency, all-pairs shortest paths, the normalised
+# Laplacian and its eigendecomposition), 8 K^2 bytes each and O(K^3) time; 4096 is ten times the paper's largest
+# graph (400) and runs here. (Node indices also travel as int16, which would allow 32767.)
+MAX_NODES = 4096
+# Kernel length scales and time spans (horizon, window, sample spacing): within these the squared scaled distances
+# (|dp|^2 / l^2 and dt^2 / l^2 over any mission's times) stay far inside float64; beyond them the kernel is at its
+# limit already (every row independent of the others, or all rows identical up to the jitter).
+MIN_SCALE, MAX_SCALE = 1e-6, 1e6
+# The unit square's diagonal: the longest edge, hence the longest step (unit speed), and the sensing radius beyond
+# which every sample detects every target.
+DIAGONAL = float(np.sqrt(2.0))
+# A target faster than this many times the agents crosses the square several times in one step.
+MAX_TARGET_SPEED = 100.0
+# One GP per target: the belief's per-target matrices and the 4N + 1 node features grow with N (paper: 8).
+MAX_TARGETS = 256
+# The trajectories keep every step's nodes for the picture; 10^6 steps are 3 * 10^4 times the paper's budget.
+MAX_BUDGET = 10**6
+# IG <= n_targets, CP <= 1 and PP <= n_agents * DIAGONAL, so rewards stay far inside float32 (SB3's buffers).
+MAX_REWARD_WEIGHT = 1e6
+# Memory (the machine has 24 GB). The GP's shared rows (the misses, up to M per sample instant) that the window can
+# hold: their inverse kernel matrix is n^2 float64, 2 GiB at the bound.
+MAX_WINDOW_ROWS = 2**14
+# The targets' route tables (a point every ARC_STEP of the longest mission, 16 bytes each): 1 GiB at the bound.
+MAX_ROUTE_POINTS = 2**26
+# The node histories (views x K x H' x (4N + 1) entries, held about three times: history, pooled copy, frame):
+# 512 MiB each in float32 at the bound.
+MAX_NODE_HISTORY_ENTRIES = 2**27
 OBS_DTYPES = {"float16": np.float16, "float32": np.float32}
 # What reset and step return per agent: observations and infos.
 Observations = dict[str, dict[str, np.ndarray]]
@@ -166,8 +200,8 @@ Infos = dict[str, dict[str, Any]]
 
 
 def env(**kwargs: Any) -> AECEnv:
-    """The AEC version of the environment (PettingZoo's ``parallel_to_aec``)."""
-    return parallel_to_aec(parallel_env(**kwargs))
+    """The AEC version of the environment (PettingZoo's ``parallel_to_aec``, checking each move at its own step)."""
+    return OrderEnforcingWrapper(MoveCheckingAECEnv(parallel_env(**kwargs)))
 
 
 def parallel_env(**kwargs: Any) -> PersistentMonitoringEnv:
@@ -176,6 +210,17 @@ def parallel_env(**kwargs: Any) -> PersistentMonitoringEnv:
 
 
 raw_env = parallel_env
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """``array``, made read-only: observation arrays are shared between agents and with the env, never copied."""
+    array.flags.writeable = False
+    return array
+
+
+def _in_range(value: Any, low: float, high: float, low_open: bool = False) -> bool:
+    """Whether ``value`` is a finite number in ``[low, high]`` (``(low, high]`` with ``low_open``)."""
+    return is_real(value) and (value > low if low_open else value >= low) and value <= high
 
 
 class PersistentMonitoringEnv(ParallelEnv, EzPickle):
@@ -261,29 +306,31 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 f"an integer in [1, n_nodes - 1] = [1, {n_nodes - 1}]")  # fmt: skip
         require("n_agents", n_agents, is_integer(n_agents) and 1 <= n_agents <= n_nodes,
                 f"an integer in [1, n_nodes] = [1, {n_nodes}]")  # fmt: skip
-        require("n_targets", n_targets, is_integer(n_targets) and n_targets >= 1, "an integer >= 1")
-        require("sensing_radius", sensing_radius, is_real(sensing_radius) and sensing_radius > 0, "a number > 0")
-        require("target_speed", target_speed, is_real(target_speed) and target_speed >= 0, "a number >= 0")
-        require("budget", budget, is_integer(budget) and budget >= 1, "an integer >= 1")
+        require("n_targets", n_targets, is_integer(n_targets) and 1 <= n_targets <= MAX_TARGETS,
+                f"an integer in [1, {MAX_TARGETS}]")  # fmt: skip
+        require("sensing_radius", sensing_radius, _in_range(sensing_radius, 0, DIAGONAL, low_open=True),
+                f"a number in (0, {DIAGONAL:.6g}] (the unit square's diagonal)")  # fmt: skip
+        require("target_speed", target_speed, _in_range(target_speed, 0, MAX_TARGET_SPEED),
+                f"a number in [0, {MAX_TARGET_SPEED:g}]")  # fmt: skip
+        require("budget", budget, is_integer(budget) and 1 <= budget <= MAX_BUDGET, f"an integer in [1, {MAX_BUDGET}]")
         require("history", history, is_integer(history) and history >= 1, "an integer >= 1")
         require("pool_stride", pool_stride, is_integer(pool_stride) and pool_stride >= 1 and history % pool_stride == 0,
                 f"an integer >= 1 that divides history ({history})")  # fmt: skip
-        require("horizon", horizon, is_real(horizon) and horizon >= 0, "a number >= 0")
+        require("horizon", horizon, _in_range(horizon, 0, MAX_SCALE), f"a number in [0, {MAX_SCALE:g}]")
         require("reward_weights", reward_weights,
                 isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
-                and all(is_real(w) and w >= 0 for w in reward_weights),
-                "three numbers >= 0 (w_info, w_cov, w_path)")  # fmt: skip
+                and all(_in_range(w, 0, MAX_REWARD_WEIGHT) for w in reward_weights),
+                f"three numbers in [0, {MAX_REWARD_WEIGHT:g}] (w_info, w_cov, w_path)")  # fmt: skip
         require("detection_position", detection_position, detection_position in DETECTION_POSITIONS,
                 f"one of {DETECTION_POSITIONS}")  # fmt: skip
         require("info_gain_at", info_gain_at, info_gain_at in INFO_GAIN_SITES, f"one of {INFO_GAIN_SITES}")
-        require("space_length_scale", space_length_scale, is_real(space_length_scale) and space_length_scale > 0,
-                "a number > 0")  # fmt: skip
-        require("time_length_scale", time_length_scale, is_real(time_length_scale) and time_length_scale > 0,
-                "a number > 0")  # fmt: skip
+        scales = f"a number in [{MIN_SCALE:g}, {MAX_SCALE:g}]"
+        require("space_length_scale", space_length_scale, _in_range(space_length_scale, MIN_SCALE, MAX_SCALE), scales)
+        require("time_length_scale", time_length_scale, _in_range(time_length_scale, MIN_SCALE, MAX_SCALE), scales)
         require("window_length_scales", window_length_scales,
-                is_real(window_length_scales) and window_length_scales > 0, "a number > 0")  # fmt: skip
+                _in_range(window_length_scales, MIN_SCALE, MAX_SCALE), scales)  # fmt: skip
         require("sampling", sampling, sampling in SAMPLINGS, f"one of {SAMPLINGS}")
-        require("sample_spacing", sample_spacing, is_real(sample_spacing) and sample_spacing > 0, "a number > 0")
+        require("sample_spacing", sample_spacing, _in_range(sample_spacing, MIN_SCALE, MAX_SCALE), scales)
         require("mission_end", mission_end, mission_end in MISSION_ENDS, f"one of {MISSION_ENDS}")
         require("communication", communication, communication in COMMUNICATIONS, f"one of {COMMUNICATIONS}")
         require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
@@ -326,6 +373,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             f"large enough to connect {n_nodes} nodes (no connected graph in {FEASIBILITY_TRIES} samples)",
         )
 
+        self._check_memory()
+
         self.possible_agents = [f"agent_{m}" for m in range(n_agents)]
         self.agents: list[str] = []
         self.n_actions = max_degree(n_nodes, k_neighbors)
@@ -345,6 +394,35 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._metric_grid = metric_grid()
         self._np_random: np.random.Generator | None = None
         self._figure: Figure | None = None
+        self._has_episode = False  # set by a completed reset(); the methods that read an episode need one
+
+    def _check_memory(self) -> None:
+        """Refuse keyword combinations whose GP rows, target routes or node histories would not fit in memory."""
+        k, m, n = self.n_nodes, self.n_agents, self.n_targets
+        # Upper bounds, whatever the graph: the window holds at most the mission's samples, and with "travel" or
+        # "clock" at most the window's (plus the step being recorded, at most DIAGONAL long) per sample_spacing.
+        if self.sampling == "step_end":
+            require("budget", self.budget, m * (self.budget + 1) <= MAX_WINDOW_ROWS,
+                    f"at most {MAX_WINDOW_ROWS // m - 1} with n_agents={m} and sampling='step_end' (the window may "
+                    f"keep all n_agents x (budget + 1) samples as GP rows, at most {MAX_WINDOW_ROWS})")  # fmt: skip
+        else:
+            window = self.window_length_scales * self.time_length_scale
+            span = min(window + DIAGONAL, self.budget * DIAGONAL)
+            require("sample_spacing", self.sample_spacing, m * (span / self.sample_spacing + 1) <= MAX_WINDOW_ROWS,
+                    f"at least {span / (MAX_WINDOW_ROWS / m - 1):.3g} with n_agents={m}, budget={self.budget} and a "
+                    f"window of {window:.3g} time units (n_agents x (min(window + sqrt(2), budget sqrt(2)) / "
+                    f"sample_spacing + 1) GP rows, at most {MAX_WINDOW_ROWS})")  # fmt: skip
+        route_points = n * (self.target_speed * self.budget * DIAGONAL / ARC_STEP + 3)
+        fastest = (MAX_ROUTE_POINTS / n - 3) * ARC_STEP / (self.budget * DIAGONAL)
+        require("target_speed", self.target_speed, route_points <= MAX_ROUTE_POINTS,
+                f"at most {fastest:.3g} with n_targets={n} and budget={self.budget} (the routes: n_targets x "
+                f"target_speed x budget x sqrt(2) / {ARC_STEP} points, at most {MAX_ROUTE_POINTS})")  # fmt: skip
+        views = 1 if self.communication == "shared" else m
+        per_slot = views * k * (4 * n + 1)
+        require("history", self.history, per_slot * (self.history // self.pool_stride) <= MAX_NODE_HISTORY_ENTRIES,
+                f"at most {MAX_NODE_HISTORY_ENTRIES // per_slot} pooled slots (history / pool_stride) with "
+                f"n_nodes={k}, n_targets={n} and {views} node histories (views x n_nodes x history / pool_stride x "
+                f"(4 n_targets + 1) entries, at most {MAX_NODE_HISTORY_ENTRIES})")  # fmt: skip
 
     def _new_belief(self) -> TargetBeliefs:
         window = self.window_length_scales * self.time_length_scale
@@ -382,6 +460,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         if seed is not None or self._np_random is None:
             self._np_random, _ = seeding.np_random(seed)
         rng = self._np_random
+        self._has_episode = False
         self.agents = self.possible_agents[:]
         self.graph: Graph = sample_knn_graph(rng, self.n_nodes, self.k_neighbors)
         self.routes = TargetRoutes(rng, self.n_targets, self.target_speed, self.budget * self.graph.max_edge_length)
@@ -398,7 +477,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._metric_steps = 0
         static = np.concatenate([self.graph.positions, self.graph.laplacian_encoding, np.zeros((self.n_nodes, 1))], 1)
         self._static_node_graph = to_dtype(static, OBS_DTYPES[self.obs_dtype])
-        self._graph_neighbors = self.graph.neighbors.astype(np.int16)
+        self._graph_neighbors = _read_only(self.graph.neighbors.astype(np.int16))
         for belief in (self._belief, *self._agent_beliefs):
             belief.reset()
             belief.set_query_points(self.graph.positions)
@@ -409,6 +488,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._update_features(
             self._belief.predict_at_query_points([self.time, self.time + self.horizon]) if shared else None
         )
+        self._has_episode = True
         infos: Infos = {agent: {} for agent in self.agents}
         if self.track_metrics:
             metrics = self._accumulate_metrics()
@@ -418,9 +498,8 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             self.render()
         return self._observations(), infos
 
-    def step(
-        self, actions: dict[str, Any]
-    ) -> tuple[Observations, dict[str, float], dict[str, bool], dict[str, bool], Infos]:
+    def step(self, actions: Any) -> tuple[Observations, dict[str, float], dict[str, bool], dict[str, bool], Infos]:
+        self._require_episode("step")
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         moves = self._validated_moves(actions)
@@ -488,10 +567,15 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         return observations, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        """The centralized state: true target positions and velocities, agent coordinates, remaining budget."""
+        """The centralized state: true target positions and velocities, agent coordinates, remaining budget.
+
+        Read-only (as every observation array): ``state().copy()`` gives one to write.
+        """
+        self._require_episode("state")
         return self._state
 
     def render(self) -> np.ndarray | None:
+        self._require_episode("render")
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without a render_mode; set render_mode at construction")
             return None
@@ -516,12 +600,14 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     # --------------------------------------------------------------------------------------------- metrics
     def current_metrics(self) -> dict[str, float]:
         """Avg Unc, JSD and RMSE of the belief now (40 x 40 grid), and the visits counted so far."""
+        self._require_episode("current_metrics")
         mean, var = self._belief.predict(self._metric_grid, self.time)
         metrics = belief_metrics(self._metric_grid, self.routes.positions(self.time), mean, np.sqrt(var))
         return {**metrics, **self._visit_metrics()}
 
     def episode_metrics(self) -> dict[str, float]:
         """Grid metrics averaged over the steps they were computed at (all with ``track_metrics``), and visits."""
+        self._require_episode("episode_metrics")
         if self.track_metrics:
             averages = {key: total / self._metric_steps for key, total in self._metric_sums.items()}
             return {**averages, **self._visit_metrics(), "metric_steps": self._metric_steps}
@@ -538,23 +624,35 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         return {"min_visits": float(self.visits.min()), "avg_visits": float(self.visits.mean())}
 
     # ------------------------------------------------------------------------------------------- internals
-    def _validated_moves(self, actions: dict[str, Any]) -> np.ndarray:
+    def _require_episode(self, method: str) -> None:
+        if not self._has_episode:
+            raise RuntimeError(f"{method}() called before reset(); call reset() first")
+
+    def _validated_moves(self, actions: Any) -> np.ndarray:
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions must be a dict of one action per live agent, got {type(actions).__name__}")
         missing = [agent for agent in self.agents if agent not in actions]
         unknown = [agent for agent in actions if agent not in self.agents]
         if missing or unknown:
             raise ValueError(f"actions must name every live agent once: missing {missing}, unknown {unknown}")
-        moves = np.empty(self.n_agents, dtype=np.int64)
-        for m, agent in enumerate(self.agents):
-            action = np.asarray(actions[agent])
-            if action.size != 1 or action.dtype.kind not in "iu":
-                raise ValueError(f"action of {agent} must be one integer, got {actions[agent]!r}")
-            a = int(action.reshape(()))
-            node = self.agent_nodes[m]
-            if not (0 <= a < self.n_actions) or not self.graph.neighbor_mask[node, a]:
-                valid = np.flatnonzero(self.graph.neighbor_mask[node]).tolist()
-                raise ValueError(f"action {a} of {agent} is not a valid move from node {node}; valid actions: {valid}")
-            moves[m] = a
-        return moves
+        return np.array([self._validated_move(agent, actions[agent]) for agent in self.agents], dtype=np.int64)
+
+    def _validated_move(self, agent: str, action: Any) -> int:
+        """``action`` of the live ``agent`` as an int; ``ValueError`` unless its ``action_mask`` allows that move."""
+        try:
+            array = np.asarray(action)
+        except ValueError:  # a ragged sequence
+            array = np.asarray(None)
+        if array.size != 1 or array.dtype.kind not in "iu":
+            raise ValueError(f"action of {agent} must be one integer, got {action!r}")
+        a = int(array.reshape(()))
+        if not 0 <= a < self.n_actions:
+            raise ValueError(f"action of {agent} must be an integer in [0, {self.n_actions - 1}], got {a}")
+        node = self.agent_nodes[self.possible_agents.index(agent)]
+        if not self.graph.neighbor_mask[node, a]:
+            valid = np.flatnonzero(self.graph.neighbor_mask[node]).tolist()
+            raise ValueError(f"action {a} of {agent} is not a valid move from node {node}; valid actions: {valid}")
+        return a
 
     def _variance_at_targets(self) -> np.ndarray:
         """(N,) the GP variance of each target at its own true position now."""
@@ -703,15 +801,17 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             node_history, history_mask = history.pooled()
             node_graph = self._static_node_graph.copy()
             node_graph[:, -1] = np.minimum(self.graph.distances[nodes].min(0), AGENT_DISTANCE_CLIP)
-            self._views.append((node_history, history_mask, node_graph))
-        self._state = np.concatenate(
-            [
-                self.routes.positions(self.time).ravel(),
-                self.routes.velocities(self.time).ravel(),
-                self.graph.positions[self.agent_nodes].ravel(),
-                [1.0 - self.steps / self.budget],
-            ]
-        ).astype(np.float32)
+            self._views.append((_read_only(node_history), _read_only(history_mask), _read_only(node_graph)))
+        self._state = _read_only(
+            np.concatenate(
+                [
+                    self.routes.positions(self.time).ravel(),
+                    self.routes.velocities(self.time).ravel(),
+                    self.graph.positions[self.agent_nodes].ravel(),
+                    [1.0 - self.steps / self.budget],
+                ]
+            ).astype(np.float32)
+        )
 
     def _node_frame(self, mean: np.ndarray, var: np.ndarray, present: np.ndarray) -> np.ndarray:
         """(K, 4N + 1) one frame of node features: mean and std now and later, presence of the ``present`` nodes."""
@@ -732,16 +832,17 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 "history_mask": history_mask,
                 "node_graph": node_graph,
                 "graph_neighbors": self._graph_neighbors,
-                "agent_id": np.array([m], dtype=np.int64),
-                "agent_node": np.array([self.agent_nodes[m]], dtype=np.int64),
-                "neighbors": neighbors[m].astype(np.int64),
-                "action_mask": masks[m],
+                "agent_id": _read_only(np.array([m], dtype=np.int64)),
+                "agent_node": _read_only(np.array([self.agent_nodes[m]], dtype=np.int64)),
+                "neighbors": _read_only(neighbors[m].astype(np.int64)),
+                "action_mask": _read_only(masks[m]),
                 "state": self._state,
             }
         return observations
 
     def scene(self) -> Scene:
         """What a picture of the current step shows (see ``compass_sb3.envs.rendering``)."""
+        self._require_episode("scene")
         grid = metric_grid(MAP_RESOLUTION)
         _, var = self._belief.predict(grid, self.time)
         std = np.sqrt(var)
@@ -758,3 +859,21 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             sensing_radius=self.sensing_radius,
             title=f"step {self.steps}/{self.budget}, t = {self.time:.2f}, GP std ({which})",
         )
+
+
+class MoveCheckingAECEnv(parallel_to_aec_wrapper):
+    """PettingZoo's ``parallel_to_aec`` wrapper, refusing an invalid move at the agent's own step.
+
+    The parallel env sees the moves of a round only at its last agent's step; this checks each live agent's action
+    when it is given (``ValueError``, nothing changed), so that the error names the agent that made it.
+
+    :param parallel_env: the persistent-monitoring parallel env
+    """
+
+    env: PersistentMonitoringEnv
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        if not (self.terminations[agent] or self.truncations[agent]):
+            self.env._validated_move(agent, action)
+        super().step(action)

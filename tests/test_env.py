@@ -1004,8 +1004,8 @@ def test_agents_ending_on_one_node_pay_the_full_coverage_penalty():
     ("kwargs", "message"),
     [
         ({"sampling": "often"}, "sampling must be one of"),
-        ({"sample_spacing": 0.0}, "sample_spacing must be a number > 0"),
-        ({"window_length_scales": -1.0}, "window_length_scales must be a number > 0"),
+        ({"sample_spacing": 0.0}, "sample_spacing must be a number in \\[1e-06, 1e\\+06\\], got 0.0"),
+        ({"window_length_scales": -1.0}, "window_length_scales must be a number in \\[1e-06, 1e\\+06\\], got -1.0"),
     ],
 )
 def test_sensing_and_window_keywords_are_checked(kwargs, message):

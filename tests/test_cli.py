@@ -447,6 +447,18 @@ def test_out_of_range_flags_are_refused_not_replaced(tmp_path, flags, message, c
     assert not (tmp_path / "logs").exists()
 
 
+def test_a_run_whose_set_up_fails_saves_no_model(tmp_path, monkeypatch):
+    from compass_sb3.vec_env import CompassVecEnv
+
+    def reset_fails(self):
+        raise RuntimeError("the env copies could not be reset")
+
+    monkeypatch.setattr(CompassVecEnv, "reset", reset_fails)  # SB3's learn resets the env in its set-up
+    with pytest.raises(RuntimeError, match="could not be reset"):
+        train_main(train_args(tmp_path, "--eval-freq", "-1"))
+    assert list((tmp_path / "logs").rglob("*.zip")) == []
+
+
 def test_i_with_a_missing_model_is_refused(tmp_path):
     message = system_exit_message(train_args(tmp_path, "-i", str(tmp_path / "missing.zip"), "--eval-freq", "-1"))
     assert message == f"compass train: error: -i: no such model file {tmp_path / 'missing.zip'}"

@@ -20,6 +20,8 @@ from compass_sb3.evaluation.runs import ERRORS_FILE
 from compass_sb3.registration import PAPER_SETTING
 
 PROG = "compass eval"
+# ``--ray`` without an address: a Ray started on this machine.
+LOCAL_RAY = "local"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,7 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="other env keywords for every setting, as in training (e.g. k_neighbors:6)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of run 0 (run r uses seed + r)")
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
-    parser.add_argument("--workers", type=positive_int, default=2, help="worker processes")
+    parser.add_argument("--workers", type=positive_int, default=2, help="worker processes (not with --ray)")
+    parser.add_argument("--ray", nargs="?", const=LOCAL_RAY, default=None, metavar="ADDRESS",
+                        help="run the runs as Ray tasks: on the cluster at ADDRESS, or without one on a Ray started "
+                             "here (docs/scaling.md); this process alone writes runs.csv")  # fmt: skip
     parser.add_argument("--reference", default=None, metavar="METHOD",
                         help="the method comparison.md compares every other against (default: compass)")  # fmt: skip
     parser.add_argument("--distinct-destinations", action="store_true",
@@ -102,6 +107,12 @@ def plan_from_argv(argv: list[str] | None = None) -> EvaluationPlan:
     )
 
 
+def ray_from_argv(argv: list[str] | None = None) -> tuple[bool, str | None]:
+    """Whether ``--ray`` is given, and its cluster address (None: a Ray started on this machine)."""
+    address = build_parser().parse_args(argv).ray
+    return address is not None, None if address in (None, LOCAL_RAY) else address
+
+
 def main(argv: list[str] | None = None) -> None:
     """``compass eval``: exits with an error line on bad input, and with a failure count if runs failed.
 
@@ -114,6 +125,16 @@ def main(argv: list[str] | None = None) -> None:
         methods = prepare_evaluation(plan)
     except ValueError as error:
         raise SystemExit(f"{PROG}: error: {error}") from None
-    failures = execute_evaluation(plan, methods)
+    use_ray, address = ray_from_argv(argv)
+    if not use_ray:
+        failures = execute_evaluation(plan, methods)
+    else:
+        from compass_sb3.ray_cluster import RayExecutor
+
+        executor = RayExecutor(address)
+        try:
+            failures = execute_evaluation(plan, methods, executor)
+        finally:
+            executor.shutdown(cancel_futures=True)
     if failures:
         raise SystemExit(f"{PROG}: {failures} run(s) failed; see {plan.out / ERRORS_FILE} (rerun to retry)")

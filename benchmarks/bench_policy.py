@@ -25,6 +25,13 @@ Three sections, every process held to one BLAS/OpenMP/torch thread:
    storage of the rollout buffer (every observation array plus actions, rewards, returns, values, log_probs,
    advantages, episode_starts).
 
+With ``--compare`` it runs only a fourth section instead: the config block that real runs use
+(``PersistentMonitoringCPU-v0`` of zoo_configs/compass.yml: 16 env copies, n_steps 100, batch_size 240, n_epochs 2,
+d_model 64) trained for two learn iterations on the training implementation of commit 26f1584 (``Reference*`` below:
+the same hyperparameters and network, computed as they were then) and on today's, alternating for
+``--compare-rounds`` rounds in one process, with the rollout, update and overall rates of each and the ratio of the
+overall rates (mean over rounds). The load average is printed before each training.
+
 The 1-minute load average is printed before and after, to show whether the machine was busy. The default run takes
 about a minute on 2 cores (63 s on 2026-12-17, nothing else running).
 
@@ -33,6 +40,7 @@ Run from the repository root::
     python benchmarks/bench_policy.py
     python benchmarks/bench_policy.py --decisions 200 --n-envs 16 --n-steps 100 --n-epochs 4 --batch-size 240
     python benchmarks/bench_policy.py --num-cpus 2
+    python benchmarks/bench_policy.py --compare      # about 4 minutes
 """
 
 from __future__ import annotations
@@ -57,12 +65,22 @@ import numpy as np  # noqa: E402
 import stable_baselines3  # noqa: E402
 import torch  # noqa: E402
 from machine import cpu_model  # noqa: E402  (benchmarks/machine.py, beside this script)
+from stable_baselines3.common.buffers import DictRolloutBuffer  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm  # noqa: E402
+from stable_baselines3.common.preprocessing import preprocess_obs  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
+from torch import nn  # noqa: E402
 
 from compass_sb3 import make_vec_env  # noqa: E402
+from compass_sb3.buffers import TeamDictRolloutBuffer  # noqa: E402
 from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
 from compass_sb3.episode import Observations, TeamPolicy, play_episode  # noqa: E402
+from compass_sb3.experiment import DEFAULT_CONFIG, Experiment  # noqa: E402
+from compass_sb3.policies import CompassPolicy  # noqa: E402
+from compass_sb3.policies.compass_policy import TEAM_KEYS  # noqa: E402
+from compass_sb3.policies.layout import LAPLACIAN_ENCODING_DIM  # noqa: E402
+from compass_sb3.policies.networks import SpatioTemporalEncoder  # noqa: E402
 from compass_sb3.ppo import CompassPPO  # noqa: E402
 from compass_sb3.registration import PAPER_SETTING  # noqa: E402
 
@@ -83,6 +101,9 @@ DEFAULT_BATCH_SIZE = _PPO_DEFAULTS["batch_size"].default
 DEFAULT_NUM_CPUS = 0
 TRAIN_ITERATIONS = 2
 TRAIN_SEED = 0
+# The comparison section trains the config block that real runs use, on today's implementation and on the reference.
+COMPARE_BLOCK = "PersistentMonitoringCPU-v0"
+DEFAULT_COMPARE_ROUNDS = 2
 # A vector env of one copy for the decision section's model (its rollout buffer is never filled).
 DECISION_MODEL_N_ENVS = 1
 TORCH_THREADS = 1
@@ -303,8 +324,13 @@ def benchmark_training(settings: TrainingSettings) -> TrainingResult:
         seed=TRAIN_SEED,
         torch_threads=TORCH_THREADS,
     )
+    return timed_learn(model, vec_env)
+
+
+def timed_learn(model: CompassPPO, vec_env: Any) -> TrainingResult:
+    """``TRAIN_ITERATIONS`` learn iterations of ``model``, split into rollout and update; closes ``vec_env``."""
     timer = PhaseTimer()
-    steps_per_iteration = settings.n_steps * model.n_envs
+    steps_per_iteration = model.n_steps * model.n_envs
     start = time.perf_counter_ns()
     model.learn(total_timesteps=TRAIN_ITERATIONS * steps_per_iteration, callback=timer)
     end = time.perf_counter_ns()
@@ -336,6 +362,135 @@ def training_table(result: TrainingResult) -> str:
             f"| {steps / (rollout + update):.0f} | {steps / rollout:.0f} | {steps / update:.0f} |"
         )
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------ training: reference implementation
+# The implementation of training before the speed-ups of issue 30 (commit 26f1584), kept here only for the side-by-side
+# comparison: the same hyperparameters and the same network, computed as it was then. Each class restores one
+# difference; the library itself no longer has these paths.
+class ReferenceEncoder(SpatioTemporalEncoder):
+    """The encoder as it was: every history slot embedded (two GP layers, coordinates and presence summed, the
+    presence by a matrix product) before the temporal attention forms keys and values per slot."""
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        node_graph = obs["node_graph"]
+        coordinates = node_graph[..., :2]
+        laplacian = node_graph[..., 2 : 2 + LAPLACIAN_ENCODING_DIM]
+        nearest_agent = node_graph[..., -1:]
+        projection = self.input_projection
+        node_history = obs["node_history"]
+        history = projection.gp(node_history[..., : projection.gp_features])
+        history = history + projection.coordinates(coordinates).unsqueeze(2)
+        if projection.presence_flag is not None:
+            history = history + projection.presence_flag(node_history[..., projection.gp_features :])
+        nodes = self.temporal(history, obs["history_mask"]) + self.laplacian(laplacian)
+        if self.presence_embedding is not None:
+            nodes = nodes + self.presence_embedding((nearest_agent[..., 0] == 0).long())
+        nodes = self.spatial(nodes)  # the default "graph" scope and spatial attention
+        if self.nearest_agent_distance:
+            nodes = torch.cat([nodes, nearest_agent], dim=-1)
+        return self.output(nodes)
+
+
+class ReferencePolicy(CompassPolicy):
+    """The policy as it was: every row converted to float32 before the team check, which compared float values,
+    and torch's own Transformer layer (its attention's backward fills zero tensors for the packed projection)."""
+
+    def _build(self, lr_schedule: Any) -> None:
+        super()._build(lr_schedule)
+        for network in self.networks:
+            encoder = network.encoder
+            encoder.__class__ = ReferenceEncoder
+            for layer in encoder.spatial.layers:
+                layer.__class__ = nn.TransformerEncoderLayer
+
+    def team_groups(self, obs: dict[str, torch.Tensor]) -> int:
+        m = self.layout.n_agents
+        batch = obs["node_history"].shape[0]
+        if m == 1 or batch % m:
+            return 1
+        for key in TEAM_KEYS:
+            grouped = obs[key].reshape(batch // m, m, -1)
+            if not torch.equal(grouped, grouped[:, :1].expand_as(grouped)):
+                return 1
+        return m
+
+    def logits_and_values(self, obs: Any, with_values: bool = True) -> Any:
+        obs = preprocess_obs(obs, self.observation_space, normalize_images=False)
+        network = self._network(0)
+        group = self.team_groups(obs)
+        nodes = network.encoder({key: obs[key][::group] for key in TEAM_KEYS})
+        values = network.critic(nodes, obs, group) if with_values else None
+        return network.actor(nodes, obs, group), values
+
+
+class ReferenceBuffer(TeamDictRolloutBuffer):
+    """The buffer as it was: SB3's copy of the whole buffer into env-major order, then two copies per minibatch."""
+
+    def get(self, batch_size: int | None = None) -> Any:
+        n_samples = self.buffer_size * self.n_envs
+        teams = np.random.permutation(n_samples // self.team_size)  # noqa: NPY002 - SB3 seeds the global RNG
+        copy, step = np.divmod(teams, self.buffer_size)
+        first_agent = copy * self.team_size
+        indices = ((first_agent[:, None] + np.arange(self.team_size)) * self.buffer_size + step[:, None]).ravel()
+        if not self.generator_ready:
+            for key, obs in self.observations.items():
+                self.observations[key] = self.swap_and_flatten(obs)
+            for name in ("actions", "values", "log_probs", "advantages", "returns"):
+                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
+            self.generator_ready = True
+        batch_size = n_samples if batch_size is None else batch_size
+        for start in range(0, n_samples, batch_size):
+            yield DictRolloutBuffer._get_samples(self, indices[start : start + batch_size])
+
+
+class ReferencePPO(CompassPPO):
+    """CompassPPO as it was: SB3's rollout loop, which bootstraps truncated episodes one agent at a time."""
+
+    def collect_rollouts(self, env: Any, callback: BaseCallback, rollout_buffer: Any, n_rollout_steps: int) -> bool:
+        env.set_weights(self.current_reward_weights())
+        env.reward_scale = self.reward_scale
+        return OnPolicyAlgorithm.collect_rollouts(self, env, callback, rollout_buffer, n_rollout_steps)
+
+
+def benchmark_block(implementation: str) -> TrainingResult:
+    """``TRAIN_ITERATIONS`` learn iterations of ``COMPARE_BLOCK`` (zoo_configs/compass.yml) on ``implementation``."""
+    experiment = Experiment.from_config(DEFAULT_CONFIG, COMPARE_BLOCK, seed=TRAIN_SEED)
+    config = experiment.hyperparameters
+    vec_env = experiment.make_vec_env()
+    if implementation == "reference":
+        buffer_kwargs = {"team_size": N_AGENTS}  # (CompassPPO sets it for its own buffer class only)
+        model: CompassPPO = ReferencePPO(ReferencePolicy, vec_env, seed=TRAIN_SEED, torch_threads=TORCH_THREADS,
+                                         rollout_buffer_class=ReferenceBuffer, rollout_buffer_kwargs=buffer_kwargs,
+                                         **config.algo_kwargs)  # fmt: skip
+    else:
+        model = CompassPPO(config.policy, vec_env, seed=TRAIN_SEED, torch_threads=TORCH_THREADS, **config.algo_kwargs)
+    return timed_learn(model, vec_env)
+
+
+def comparison_lines(results: dict[str, list[TrainingResult]], loads: dict[str, list[str]]) -> list[str]:
+    """Each implementation's rates per round, and the ratio of the new to the reference."""
+    lines = [
+        "| implementation | round | load before (1, 5, 15 min) | rollout agent-steps/s | update agent-steps/s "
+        "| overall agent-steps/s (all iterations) | overall, steady state (last iteration) |",
+        "|---|---:|---|---:|---:|---:|---:|",
+    ]
+    overall: dict[str, list[float]] = {}
+    for name, runs in results.items():
+        for index, (result, load) in enumerate(zip(runs, loads[name], strict=True)):
+            its = result.iterations
+            steps = sum(it.agent_steps for it in its)
+            rollout, update = sum(it.rollout_s for it in its), sum(it.update_s for it in its)
+            last = its[-1]
+            overall.setdefault(name, []).append(steps / (rollout + update))
+            lines.append(
+                f"| {name} | {index + 1} | {load} | {steps / rollout:.0f} | {steps / update:.0f} "
+                f"| {steps / (rollout + update):.0f} | {last.agent_steps / (last.rollout_s + last.update_s):.0f} |"
+            )
+    reference, new = (float(np.mean(overall[name])) for name in ("reference", "new"))
+    lines += ["", f"Overall agent-steps/s, mean over rounds: reference {reference:.0f}, new {new:.0f}, "
+              f"ratio {new / reference:.2f}x"]  # fmt: skip
+    return lines
 
 
 # ----------------------------------------------------------------------------------------------------- memory
@@ -396,8 +551,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--n-epochs", type=int, default=DEFAULT_N_EPOCHS, help="epochs over each rollout")
     parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="minibatch size, a multiple of M")
     parser.add_argument("--num-cpus", type=int, default=DEFAULT_NUM_CPUS, help="make_vec_env worker processes")
+    parser.add_argument(
+        "--compare",
+        action="store_true",
+        help=f"only train {COMPARE_BLOCK} on the reference implementation and on today's, alternating",
+    )
+    parser.add_argument("--compare-rounds", type=int, default=DEFAULT_COMPARE_ROUNDS, help="rounds of --compare")
     args = parser.parse_args(argv)
-    for name in ("decisions", "n_envs", "n_steps", "n_epochs", "batch_size"):
+    for name in ("decisions", "n_envs", "n_steps", "n_epochs", "batch_size", "compare_rounds"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.batch_size % N_AGENTS:
@@ -407,11 +568,39 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def compare(rounds: int) -> None:
+    """The comparison section: ``COMPARE_BLOCK`` trained on the reference implementation and on today's, alternating."""
+    block = Experiment.from_config(DEFAULT_CONFIG, COMPARE_BLOCK, seed=TRAIN_SEED).hyperparameters
+    print(
+        f"torch {torch.__version__} | stable-baselines3 {stable_baselines3.__version__} | CPU: {cpu_model()} "
+        f"({os.cpu_count()} logical CPUs) | {TORCH_THREADS} thread | block {COMPARE_BLOCK} of {DEFAULT_CONFIG.name}: "
+        f"n_envs={block.n_envs}, {block.algo_kwargs}, env_kwargs={block.env_kwargs} | {TRAIN_ITERATIONS} learn "
+        f"iterations per training, {rounds} rounds (reference, then new)"
+    )
+    start = time.perf_counter()
+    results: dict[str, list[TrainingResult]] = {"reference": [], "new": []}
+    loads: dict[str, list[str]] = {"reference": [], "new": []}
+    with threadpool_limits(limits=1):
+        for _ in range(rounds):
+            for name in results:
+                loads[name].append(load_average())
+                results[name].append(benchmark_block(name))
+    print()
+    print(f"## Training throughput of {COMPARE_BLOCK}: reference (commit 26f1584) and new implementation")
+    print()
+    print("\n".join(comparison_lines(results, loads)))
+    print()
+    print(f"Load average after (1, 5, 15 min): {load_average()}; whole comparison {time.perf_counter() - start:.0f} s")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the three sections and print the header and one Markdown table per section."""
     args = parse_args(argv)
     settings = TrainingSettings(args.n_envs, args.n_steps, args.n_epochs, args.batch_size, args.num_cpus)
     torch.set_num_threads(TORCH_THREADS)
+    if args.compare:
+        compare(args.compare_rounds)
+        return
     print(header(args.decisions, settings))
     print(f"Load average before (1, 5, 15 min): {load_average()}")
     start = time.perf_counter()

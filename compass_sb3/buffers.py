@@ -7,14 +7,17 @@ from collections.abc import Generator
 import numpy as np
 from stable_baselines3.common.buffers import DictRolloutBuffer
 from stable_baselines3.common.type_aliases import DictRolloutBufferSamples
+from stable_baselines3.common.vec_env import VecNormalize
 
 
 class TeamDictRolloutBuffer(DictRolloutBuffer):
     """SB3's ``DictRolloutBuffer`` with minibatches made of whole teams.
 
-    After SB3 flattens the buffer (env-major), sample ``(e * M + j) * n_steps + step`` is agent ``j`` of env copy
-    ``e`` at ``step``. The minibatches shuffle whole team decisions ``(e, step)`` and lay out each as its M agents
-    in consecutive rows, which lets ``CompassPolicy`` encode each team once.
+    The buffer's arrays are (n_steps, n_envs, ...), and env index ``e * M + j`` is agent ``j`` of env copy ``e``. The
+    minibatches shuffle whole team decisions ``(e, step)`` and lay out each as its M agents in consecutive rows, which
+    lets ``CompassPolicy`` encode each team once. Samples are read from the arrays as they were filled: unlike SB3's,
+    ``get`` does not first copy the whole buffer into an env-major order (hundreds of MB of node tensors per rollout),
+    and each minibatch is copied once, by the indexing, not a second time into torch.
 
     :param team_size: M, agents per env copy; ``n_envs`` and the batch size must be multiples of it
     (other parameters as ``DictRolloutBuffer``)
@@ -33,14 +36,23 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
             raise ValueError(f"batch_size ({batch_size}) must be a multiple of the team size ({self.team_size})")
         teams = np.random.permutation(n_samples // self.team_size)  # noqa: NPY002 - SB3 seeds the global RNG
         copy, step = np.divmod(teams, self.buffer_size)
-        first_agent = copy * self.team_size
-        indices = ((first_agent[:, None] + np.arange(self.team_size)) * self.buffer_size + step[:, None]).ravel()
-        if not self.generator_ready:
-            for key, obs in self.observations.items():
-                self.observations[key] = self.swap_and_flatten(obs)
-            for name in ("actions", "values", "log_probs", "advantages", "returns"):
-                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
-            self.generator_ready = True
+        envs = (copy[:, None] * self.team_size + np.arange(self.team_size)).ravel()
+        steps = np.repeat(step, self.team_size)
         batch_size = n_samples if batch_size is None else batch_size
         for start in range(0, n_samples, batch_size):
-            yield self._get_samples(indices[start : start + batch_size])
+            yield self._get_samples(np.stack([steps[start : start + batch_size], envs[start : start + batch_size]]))
+
+    def _get_samples(  # type: ignore[override]
+        self, batch_inds: np.ndarray, env: VecNormalize | None = None
+    ) -> DictRolloutBufferSamples:
+        """The samples at ``batch_inds``: (2, B) rows of steps and env indices."""
+        at = (batch_inds[0], batch_inds[1])
+        return DictRolloutBufferSamples(
+            observations={key: self.to_torch(obs[at], copy=False) for key, obs in self.observations.items()},
+            # float32 actions, as SB3's
+            actions=self.to_torch(self.actions[at].astype(np.float32, copy=False), copy=False),
+            old_values=self.to_torch(self.values[at], copy=False),
+            old_log_prob=self.to_torch(self.log_probs[at], copy=False),
+            advantages=self.to_torch(self.advantages[at], copy=False),
+            returns=self.to_torch(self.returns[at], copy=False),
+        )

@@ -31,7 +31,7 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import safe_mean
+from stable_baselines3.common.utils import obs_as_tensor, safe_mean
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
 
 from compass_sb3.buffers import TeamDictRolloutBuffer
@@ -257,10 +257,53 @@ class CompassPPO(PPO):
     def collect_rollouts(
         self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int
     ) -> bool:
+        """SB3's rollout loop, with the curriculum's weights set first and the values of truncated episodes' last
+        observations computed in one batch per step (SB3 runs the policy once per agent for them, each time without
+        the team grouping: a few percent of a rollout here, where every env copy ends its episodes at the same step).
+        """
         team_env = cast(TeamRewardWrapper, env)  # SB3 passes self.env, wrapped by __init__ and set_env
         team_env.set_weights(self.current_reward_weights())
         team_env.reward_scale = self.reward_scale  # (a loaded model's own value, not the constructor default)
-        return super().collect_rollouts(team_env, callback, rollout_buffer, n_rollout_steps)
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        n_steps = 0
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        while n_steps < n_rollout_steps:
+            with torch.no_grad():
+                actions, values, log_probs = self.policy(obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
+            actions = actions.cpu().numpy()
+            new_obs, rewards, dones, infos = team_env.step(actions)
+            self.num_timesteps += team_env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            n_steps += 1
+            actions = actions.reshape(-1, 1)  # a Discrete action space: SB3 stores (n_envs, 1)
+            self._bootstrap_truncated(rewards, dones, infos)
+            rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts, values, log_probs)  # type: ignore[arg-type]
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+        with torch.no_grad():
+            values = self.policy.predict_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    def _bootstrap_truncated(self, rewards: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        """Add ``gamma * V(last observation)`` to the rewards of episodes cut by a time limit (SB3's bootstrapping)."""
+        truncated = [index for index, done in enumerate(dones) if done
+                     and infos[index].get("terminal_observation") is not None
+                     and infos[index].get("TimeLimit.truncated", False)]  # fmt: skip
+        if not truncated:
+            return
+        last = [infos[index]["terminal_observation"] for index in truncated]
+        stacked = {key: np.stack([observation[key] for observation in last]) for key in last[0]}
+        with torch.no_grad():
+            terminal_values = self.policy.predict_values(obs_as_tensor(stacked, self.device))
+        rewards[truncated] += self.gamma * terminal_values.cpu().numpy().reshape(-1)
 
     # ---------------------------------------------------------------------------------------- statistics
     def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:

@@ -32,6 +32,18 @@ from compass_sb3.validation import is_integer, require
 TEAM_KEYS = ("node_history", "history_mask", "node_graph", "graph_neighbors")
 
 
+def row_bits(tensor: torch.Tensor) -> torch.Tensor:
+    """The bytes of each row of ``tensor`` (B, ...), as (B, n) integers of 8 bytes where they divide evenly.
+
+    Rows with equal bits give the encoder equal inputs; comparing them as wide integers is several times faster than
+    comparing float16 values (measured).
+    """
+    raw = tensor.reshape(tensor.shape[0], -1).contiguous().view(torch.uint8)
+    if raw.shape[-1] % 8 == 0 and raw.storage_offset() % 8 == 0:
+        return raw.view(torch.int64)
+    return raw
+
+
 class CompassNetwork(nn.Module):
     """One encoder with its actor and critic heads (one per agent when parameters are not shared)."""
 
@@ -184,7 +196,8 @@ class CompassPolicy(ActorCriticPolicy):
 
     # --------------------------------------------------------------------------------------- the network
     def team_groups(self, obs: dict[str, torch.Tensor]) -> int:
-        """Size of the groups of consecutive rows that share their node tensors: M if every group does, else 1.
+        """Size of the groups of consecutive rows that share their node tensors (bit for bit): M if every group does,
+        else 1.
 
         M is read off the batch's ``state`` (4N + 2M + 1 wide), so a policy trained with one team size also groups
         the teams of another.
@@ -194,7 +207,7 @@ class CompassPolicy(ActorCriticPolicy):
         if m == 1 or batch % m:
             return 1
         for key in TEAM_KEYS:
-            grouped = obs[key].reshape(batch // m, m, -1)
+            grouped = row_bits(obs[key]).reshape(batch // m, m, -1)
             if not torch.equal(grouped, grouped[:, :1].expand_as(grouped)):
                 return 1
         return m
@@ -206,8 +219,8 @@ class CompassPolicy(ActorCriticPolicy):
         self, network: CompassNetwork, obs: dict[str, torch.Tensor], with_values: bool
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         group = self.team_groups(obs)
-        team_obs = {key: obs[key][::group] for key in TEAM_KEYS}  # the first agent of each group
-        nodes = network.encoder(team_obs)
+        # The first agent of each group, in the observation's dtypes: the encoder converts what it reads.
+        nodes = network.encoder({key: obs[key][::group] for key in TEAM_KEYS})
         values = network.critic(nodes, obs, group) if with_values else None
         return network.actor(nodes, obs, group), values
 
@@ -224,8 +237,13 @@ class CompassPolicy(ActorCriticPolicy):
         Acting needs no values, and the actor reads no size that depends on K or M, so a policy acts in graphs and
         teams of other sizes than it was trained on (agents beyond its networks reuse them, ``agent_id`` modulo).
         """
-        # a dict of tensors: __init__ accepts only the env's Dict observation space
-        obs = cast(dict[str, torch.Tensor], preprocess_obs(obs, self.observation_space, normalize_images=False))
+        # A dict of tensors: __init__ accepts only the env's Dict observation space. SB3's preprocessing (float32
+        # for these Box spaces) is left to the encoder for the node tensors, which it reads once per team.
+        obs = cast(dict[str, torch.Tensor], obs)
+        per_agent = {key: value for key, value in obs.items() if key not in TEAM_KEYS}
+        per_agent = cast(dict[str, torch.Tensor], preprocess_obs(per_agent, self.observation_space,
+                                                                 normalize_images=False))  # fmt: skip
+        obs = {**obs, **per_agent}
         if self.share_parameters:
             return self._network_outputs(self._network(0), obs, with_values)
         agent_id = obs["agent_id"].long().reshape(-1) % len(self.networks)

@@ -7,7 +7,10 @@ of a team decision share (the node history and the graph), so a team's agents ca
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from compass_sb3.policies.layout import LAPLACIAN_ENCODING_DIM, ObservationLayout
@@ -49,11 +52,26 @@ class InputProjection(nn.Module):
         self.presence_flag = nn.Linear(1, d_model, bias=False) if presence else None
 
     def forward(self, node_history: torch.Tensor, coordinates: torch.Tensor) -> torch.Tensor:
-        """(B, K, H', F) history and (B, K, 2) coordinates to (B, K, H', d) embeddings."""
-        embedded = self.gp(node_history[..., : self.gp_features]) + self.coordinates(coordinates).unsqueeze(2)
+        """(B, K, H', F) history and (B, K, 2) coordinates (any float dtype) to (B, K, H', d) float32 embeddings."""
+        # Converting the slice (float16 in the buffer) gives the first layer a contiguous input in one pass.
+        gp_features = node_history[..., : self.gp_features].float()
+        embedded = self.gp(gp_features) + self.coordinates(coordinates.float()).unsqueeze(2)
         if self.presence_flag is not None:
-            embedded = embedded + self.presence_flag(node_history[..., self.gp_features :])
+            # The layer's product written out: a matrix product with an inner size of 1 is several times slower.
+            flag = node_history[..., self.gp_features :].float()
+            embedded = embedded + flag * self.presence_flag.weight[:, 0]
         return embedded
+
+    def parts(
+        self, node_history: torch.Tensor, coordinates: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The terms of ``forward``'s embedding before they are summed: the GP features' hidden layer (B, K, H', d),
+        the node's term (coordinate embedding plus the second GP layer's bias, (B, K, d)) and the presence flags
+        (B, K, H', 1) or None; ``forward`` is ``gp[2].weight @ hidden + node + presence_flag.weight * flags``."""
+        hidden = torch.relu(self.gp[0](node_history[..., : self.gp_features].float()))
+        node_term = self.coordinates(coordinates.float()) + cast(nn.Linear, self.gp[2]).bias
+        flags = node_history[..., self.gp_features :].float() if self.presence_flag is not None else None
+        return hidden, node_term, flags
 
 
 class TemporalEncoder(nn.Module):
@@ -90,6 +108,60 @@ class TemporalEncoder(nn.Module):
         scores = (query.unsqueeze(2) * key).sum(-1) * head_dim**-0.5  # (B, K, H', heads)
         scores = scores.masked_fill(history_mask[:, None, :, None] < 0.5, float("-inf"))
         fused = (scores.softmax(2).unsqueeze(-1) * value).sum(2).reshape(batch, n_nodes, d_model)
+        return self.norm(newest + self.out(fused))
+
+    def forward_projected(
+        self, projection: InputProjection, node_history: torch.Tensor, coordinates: torch.Tensor,
+        history_mask: torch.Tensor,
+    ) -> torch.Tensor:  # fmt: skip
+        """``forward(projection(node_history, coordinates), history_mask)``, computed without the history's embeddings.
+
+        The same function and gradients up to float32 rounding, in about half the arithmetic. A slot's embedding is
+        ``e_s = W2 h_s + c + p f_s`` (``h_s`` the GP features' hidden layer, ``c`` the node's coordinate embedding and
+        the layer's bias, ``f_s`` the presence flag), and keys and values are linear in it, so:
+
+        - a head's score ``q . (Wk e_s + bk)`` is ``(Wk W2)^T q . h_s + f_s q . Wk p`` plus a term that does not
+          depend on the slot, which the softmax over the slots cancels;
+        - a head's output ``sum_s a_s (Wv e_s + bv)`` is ``Wv W2 (sum_s a_s h_s) + (sum_s a_s f_s) Wv p + Wv c + bv``,
+          as the weights ``a_s`` sum to 1.
+
+        So the second GP layer runs on the newest slot only, and keys and values are never formed per slot: the
+        per-slot work is two batched products of (H' x d) by (d x heads) per node.
+        """
+        if not self.attention:
+            return self(projection(node_history, coordinates), history_mask)
+        hidden, node_term, flags = projection.parts(node_history, coordinates)  # (B, K, H', d), (B, K, d), flags
+        batch, n_nodes, n_slots, d_model = hidden.shape
+        head_dim = d_model // self.n_heads
+        rows, heads = batch * n_nodes, self.n_heads
+        second = cast(nn.Linear, projection.gp[2])
+        presence = None if projection.presence_flag is None else projection.presence_flag.weight[:, 0]
+        newest = F.linear(hidden[:, :, -1], second.weight) + node_term  # (the bias is in node_term)
+        if flags is not None and presence is not None:
+            newest = newest + flags[:, :, -1] * presence
+        query = self.query(newest).reshape(rows, heads, head_dim)
+        w_key, w_value = self.key_value.weight.reshape(2, heads, head_dim, d_model).unbind()
+        b_value = self.key_value.bias[d_model:]
+        key_map = torch.matmul(w_key, second.weight)  # (heads, head_dim, d): Wk W2 per head
+        value_map = torch.matmul(w_value, second.weight)
+        slots = hidden.reshape(rows, n_slots, d_model)
+        reads = torch.matmul(query.transpose(0, 1), key_map).transpose(0, 1)  # (rows, heads, d)
+        scores = torch.bmm(slots, reads.transpose(1, 2))  # (rows, H', heads)
+        if flags is not None and presence is not None:
+            presence_key = torch.matmul(w_key, presence)  # (heads, head_dim)
+            scores = scores + flags.reshape(rows, n_slots, 1) * (query * presence_key).sum(-1).unsqueeze(1)
+        scores = scores * head_dim**-0.5
+        scores = scores.masked_fill(history_mask.reshape(batch, 1, n_slots, 1).expand(batch, n_nodes, n_slots, 1)
+                                    .reshape(rows, n_slots, 1) < 0.5, float("-inf"))  # fmt: skip
+        weights = scores.softmax(1)
+        pooled = torch.bmm(weights.transpose(1, 2), slots)  # (rows, heads, d): sum_s a_s h_s per head
+        fused = torch.matmul(pooled.transpose(0, 1), value_map.transpose(1, 2)).transpose(0, 1)  # (rows, heads, hd)
+        if flags is not None and presence is not None:
+            presence_value = torch.matmul(w_value, presence)  # (heads, head_dim)
+            pooled_flags = (weights * flags.reshape(rows, n_slots, 1)).sum(1)  # (rows, heads)
+            fused = fused + pooled_flags.unsqueeze(-1) * presence_value
+        constant = F.linear(node_term, w_value.reshape(d_model, d_model), b_value)
+        fused = fused.reshape(batch, n_nodes, d_model) + constant
         return self.norm(newest + self.out(fused))
 
 
@@ -134,6 +206,35 @@ def neighbour_attention_mask(graph_neighbors: torch.Tensor, n_heads: int) -> tor
     return (~allowed).repeat_interleave(n_heads, dim=0)
 
 
+class NodeAttentionLayer(nn.TransformerEncoderLayer):
+    """``nn.TransformerEncoderLayer`` (post-norm, no dropout) whose self-attention is written out where it trains.
+
+    Inference takes torch's fused fast path as before. With gradients, ``nn.MultiheadAttention`` splits its packed
+    projection by indexing, whose backward fills three zero tensors the size of all three projections; splitting with
+    ``unbind`` gives the same forward (bit for bit, measured) and a backward without them. The parameters, and so the
+    saved state, are those of the stock layer.
+    """
+
+    def _sa_block(
+        self,
+        x: torch.Tensor,
+        attn_mask: torch.Tensor | None,
+        key_padding_mask: torch.Tensor | None,
+        is_causal: bool = False,
+    ) -> torch.Tensor:
+        if key_padding_mask is not None or is_causal or (attn_mask is not None and attn_mask.dtype == torch.bool):
+            return super()._sa_block(x, attn_mask, key_padding_mask, is_causal)
+        attention = self.self_attn
+        batch, n_nodes, d_model = x.shape
+        n_heads = attention.num_heads
+        packed = F.linear(x, attention.in_proj_weight, attention.in_proj_bias)
+        query, key, value = packed.view(batch, n_nodes, 3, n_heads, d_model // n_heads).permute(2, 0, 3, 1, 4).unbind()
+        # the layer has turned a mask (B * heads, K, K) into an additive one (-inf where blocked)
+        additive = None if attn_mask is None else attn_mask.view(batch, n_heads, n_nodes, n_nodes)
+        fused = F.scaled_dot_product_attention(query, key, value, attn_mask=additive)
+        return attention.out_proj(fused.transpose(1, 2).reshape(batch, n_nodes, d_model))
+
+
 class SpatioTemporalEncoder(nn.Module):
     """Node embeddings ``e_final`` of one observation (paper Fig. 2: input projection, temporal, spatial encoders).
 
@@ -173,20 +274,22 @@ class SpatioTemporalEncoder(nn.Module):
         self.laplacian = nn.Linear(LAPLACIAN_ENCODING_DIM, d_model)
         self.presence_embedding = nn.Embedding(2, d_model) if presence else None
         if spatial_attention:
-            layer = nn.TransformerEncoderLayer(d_model, n_heads, ff_dim, dropout=0.0, batch_first=True)
+            layer = NodeAttentionLayer(d_model, n_heads, ff_dim, dropout=0.0, batch_first=True)
             self.spatial: nn.Module = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
         else:
             self.spatial = NeighbourMeanPooling(d_model, n_layers)
         self.output = nn.Linear(d_model + int(nearest_agent_distance), d_model)
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Observation tensors (batch first, as SB3 preprocesses them) to (B, K, d) node embeddings."""
+        """Observation tensors (batch first, in the observation's dtypes or as SB3 preprocesses them) to (B, K, d)
+        node embeddings; each feature is converted to float32 where it is read."""
         node_graph = obs["node_graph"]
         coordinates = node_graph[..., :2]
-        laplacian = node_graph[..., 2 : 2 + LAPLACIAN_ENCODING_DIM]
-        nearest_agent = node_graph[..., -1:]
-        history = self.input_projection(obs["node_history"], coordinates)
-        nodes = self.temporal(history, obs["history_mask"]) + self.laplacian(laplacian)
+        laplacian = node_graph[..., 2 : 2 + LAPLACIAN_ENCODING_DIM].float()
+        nearest_agent = node_graph[..., -1:].float()
+        nodes = self.temporal.forward_projected(self.input_projection, obs["node_history"], coordinates,
+                                                obs["history_mask"])  # fmt: skip
+        nodes = nodes + self.laplacian(laplacian)
         if self.presence_embedding is not None:
             # An agent stands on a node now exactly where the distance to the nearest agent is 0 (the pooled presence
             # flag of the history averages the last frames and cannot say).

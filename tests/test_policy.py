@@ -9,6 +9,7 @@ from stable_baselines3.common.utils import obs_as_tensor
 from compass_sb3 import make_vec_env
 from compass_sb3.policies import CompassPolicy
 from compass_sb3.policies.compass_policy import TEAM_KEYS
+from compass_sb3.policies.networks import neighbour_attention_mask
 
 SMALL = dict(n_nodes=30, k_neighbors=6, n_agents=3, n_targets=2, budget=6)
 TINY_NET = dict(d_model=32, n_heads=2)
@@ -256,3 +257,50 @@ def test_neighbour_mean_pooling_ignores_padding():
     with torch.no_grad():
         expected = pooling.norms[0](nodes + torch.relu(pooling.layers[0](means)))
         torch.testing.assert_close(pooling(nodes, neighbors), expected)
+
+
+@pytest.mark.parametrize("presence", [True, False])
+def test_projected_temporal_attention_equals_attention_over_the_embedded_history(vec_env, presence):
+    """The factored computation (keys and values never formed per slot) against the direct one, with padded slots."""
+    policy = make_policy(vec_env, presence=presence)
+    encoder = policy.networks[0].encoder
+    obs = vec_env.reset()
+    obs, *_ = vec_env.step(np.array([np.flatnonzero(mask)[0] for mask in obs["action_mask"]]))
+    batch = obs_as_tensor(obs, "cpu")
+    assert 0 < batch["history_mask"].sum() < batch["history_mask"].numel()  # some slots are padding
+    history, coordinates = batch["node_history"], batch["node_graph"][..., :2]
+    results = []
+    for factored in (True, False):
+        policy.zero_grad()
+        if factored:
+            out = encoder.temporal.forward_projected(encoder.input_projection, history, coordinates,
+                                                     batch["history_mask"])  # fmt: skip
+        else:
+            out = encoder.temporal(encoder.input_projection(history, coordinates), batch["history_mask"])
+        (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+        results.append((out.detach(), [p.grad.clone() for p in encoder.parameters() if p.grad is not None]))
+    (factored_out, factored_grads), (direct_out, direct_grads) = results
+    torch.testing.assert_close(factored_out, direct_out, rtol=1e-5, atol=1e-5)
+    assert len(factored_grads) == len(direct_grads) > 0
+    for factored_grad, direct_grad in zip(factored_grads, direct_grads, strict=True):
+        torch.testing.assert_close(factored_grad, direct_grad, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("scope", ["graph", "neighbours"])
+def test_node_attention_layer_trains_as_torchs_transformer_layer(vec_env, batch, scope):
+    policy = make_policy(vec_env, spatial_attention_scope=scope)
+    layer = policy.networks[0].encoder.spatial.layers[0]
+    reference = torch.nn.TransformerEncoderLayer(32, 2, 64, dropout=0.0, batch_first=True)
+    reference.load_state_dict(layer.state_dict())
+    nodes = torch.randn(2, SMALL["n_nodes"], 32)
+    mask = neighbour_attention_mask(batch["graph_neighbors"][::3].long(), 2) if scope == "neighbours" else None
+    grads = []
+    for module in (layer, reference):
+        module.train()
+        module.zero_grad()
+        out = module(nodes, src_mask=mask)
+        out.square().sum().backward()
+        grads.append((out.detach(), [p.grad.clone() for p in module.parameters()]))
+    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=1e-6, atol=1e-6)
+    for ours, theirs in zip(grads[0][1], grads[1][1], strict=True):
+        torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-6)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from compass_sb3 import CompassPPO, make_vec_env
@@ -65,6 +66,45 @@ def test_minibatches_hold_whole_teams():
         old_values.append(samples.old_values)
     # Every sample comes exactly once per epoch.
     np.testing.assert_array_equal(np.sort(torch.cat(old_values).numpy()), np.sort(model.rollout_buffer.values.ravel()))
+
+
+class SB3RolloutLoop(CompassPPO):
+    """CompassPPO with SB3's own rollout loop, which bootstraps truncated episodes one agent at a time."""
+
+    def collect_rollouts(self, env, callback, rollout_buffer, n_rollout_steps):
+        env.set_weights(self.current_reward_weights())
+        env.reward_scale = self.reward_scale
+        return OnPolicyAlgorithm.collect_rollouts(self, env, callback, rollout_buffer, n_rollout_steps)
+
+
+def test_rollouts_bootstrap_truncated_episodes_as_sb3_does():
+    buffers = []
+    for algo in (CompassPPO, SB3RolloutLoop):
+        model = algo("CompassPolicy", make_vec_env(2, SMALL, seed=0), n_steps=12, batch_size=12, n_epochs=1, seed=0,
+                     policy_kwargs=TINY_NET)  # fmt: skip
+        model.learn(12 * model.n_envs)  # one rollout: the budget of 5 truncates every episode twice
+        buffers.append(model.rollout_buffer)
+    ours, sb3 = buffers
+    np.testing.assert_array_equal(ours.actions, sb3.actions)
+    assert not np.array_equal(ours.rewards, sb3.rewards * 0)
+    np.testing.assert_allclose(ours.rewards, sb3.rewards, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ours.returns, sb3.returns, rtol=1e-5, atol=1e-6)
+
+
+def test_minibatch_samples_are_the_buffers_rows():
+    vec_env = make_vec_env(3, SMALL, seed=0)
+    model = tiny_model(vec_env)
+    model.learn(30)
+    buffer = model.rollout_buffer
+    for samples in buffer.get(10):
+        states, agent_ids = samples.observations["state"].numpy(), samples.observations["agent_id"].numpy()
+        for row, (state, agent_id) in enumerate(zip(states, agent_ids, strict=True)):
+            same = (buffer.observations["state"] == state).all(-1)
+            same &= (buffer.observations["agent_id"] == agent_id).all(-1)
+            ((step, env),) = np.argwhere(same)  # exactly one row of the buffer
+            assert samples.old_values[row] == buffer.values[step, env]
+            assert samples.returns[row] == buffer.returns[step, env]
+            assert samples.actions[row, 0] == buffer.actions[step, env, 0]
 
 
 def test_defaults_follow_the_paper_and_run_on_one_cpu_thread():

@@ -14,14 +14,21 @@ and reports
   std at every node at t and t + horizon (:class:`SklearnRefitReference`).
 
 The reference runs on its own env instance, reset with the same seeds and driven by the same actions, so both see
-identical dynamics and windows; the two are stepped alternately so that they share machine conditions. At the last
-step of every episode (outside the timed regions) the reference's predictions are compared with the env's belief,
-and the largest differences are printed. Every process is held to one BLAS/OpenMP thread.
+identical dynamics and windows; the two are stepped alternately so that they share machine conditions, and the
+regimes' episodes alternate too (episode e of every regime, then episode e + 1), so that a change of the machine's
+load affects both regimes alike. At the last step of every episode (outside the timed regions) the reference's
+predictions are compared with the env's belief, and the largest differences are printed. Every process is held to
+one BLAS/OpenMP thread.
+
+With ``--against REV`` it also times, in the same process, the env with the belief of git revision ``REV``
+(``envs/belief.py`` as committed there, loaded into a module of its own) beside today's, stepped alternately with the
+same seeds and actions, in each regime; their predictions at every episode's end are compared.
 
 Run from the repository root::
 
     python benchmarks/bench_env_step.py
     python benchmarks/bench_env_step.py --nodes 100 200 400 --episodes 20 --seed 0
+    python benchmarks/bench_env_step.py --nodes 200 --episodes 20 --against 52f7396 --skip-reference
 """
 
 from __future__ import annotations
@@ -34,8 +41,11 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
+import subprocess  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -47,11 +57,8 @@ from sklearn.gaussian_process.kernels import Matern  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
-from compass_sb3.envs.persistent_monitoring_v0 import (  # noqa: E402
-    CALIBRATED_REGIME,
-    GP_JITTER,
-    PersistentMonitoringEnv,
-)
+from compass_sb3.envs.belief import GP_JITTER  # noqa: E402
+from compass_sb3.envs.persistent_monitoring_v0 import CALIBRATED_REGIME, PersistentMonitoringEnv  # noqa: E402
 from compass_sb3.registration import PAPER_SETTING  # noqa: E402
 
 DEFAULT_NODES = (100, 200, 400)
@@ -68,6 +75,8 @@ WARMUP_EPISODES = 1
 WARMUP_SEED_OFFSET = 1_000_000
 MATERN_NU = 1.5
 NS_PER_MS = 1e6
+REPOSITORY = Path(__file__).resolve().parent.parent
+BELIEF_PATH = "envs/belief.py"
 
 
 class SklearnRefitReference:
@@ -160,6 +169,20 @@ class Timings:
         return self.median_reference_step_ms() / self.median_step_ms()
 
 
+@dataclass
+class VersionTimings:
+    """Step times (nanoseconds) of today's belief and of an earlier revision's, in lockstep, at one K and regime."""
+
+    n_nodes: int
+    regime: str
+    revision: str
+    step_ns: list[int] = field(default_factory=list)
+    earlier_step_ns: list[int] = field(default_factory=list)
+    last_steps_ns: list[int] = field(default_factory=list)
+    earlier_last_steps_ns: list[int] = field(default_factory=list)
+    max_diff: float = 0.0
+
+
 def make_env(n_nodes: int, regime: str) -> PersistentMonitoringEnv:
     """The benchmarked configuration: K nodes, M agents, N targets, the regime's keywords, training mode."""
     return persistent_monitoring_v0.parallel_env(
@@ -181,16 +204,17 @@ def reference_deviation(env: PersistentMonitoringEnv, reference: SklearnRefitRef
 
 def run_episode(
     env: PersistentMonitoringEnv,
-    reference: SklearnRefitReference,
+    reference: SklearnRefitReference | None,
     seed: int,
     rng: np.random.Generator,
     timings: Timings | None,
 ) -> None:
-    """One episode of the env and, in lockstep, of the reference; records into ``timings`` unless it is None."""
+    """One episode of the env and, in lockstep, of the reference (if any); records into ``timings`` unless None."""
     start = time.perf_counter_ns()
     observations, _ = env.reset(seed=seed)
     reset_ns = time.perf_counter_ns() - start
-    reference.env.reset(seed=seed)
+    if reference is not None:
+        reference.env.reset(seed=seed)
     if timings is not None:
         timings.reset_ns.append(reset_ns)
     episode_ns = []
@@ -199,35 +223,124 @@ def run_episode(
         start = time.perf_counter_ns()
         observations, *_ = env.step(actions)
         step_ns = time.perf_counter_ns() - start
+        episode_ns.append(step_ns)
+        if timings is not None:
+            timings.step_ns.append(step_ns)
+        if reference is None:
+            continue
         start = time.perf_counter_ns()
         reference.step(actions)
         reference_ns = time.perf_counter_ns() - start
         if not np.array_equal(env.agent_nodes, reference.env.agent_nodes):
             raise RuntimeError("the reference env diverged from the benchmarked env")
-        episode_ns.append(step_ns)
         if timings is not None:
-            timings.step_ns.append(step_ns)
             timings.reference_step_ns.append(reference_ns)
     if timings is not None:
         timings.last_steps_ns.extend(episode_ns[-LAST_STEPS:])
+    if timings is not None and reference is not None:
         mean_diff, std_diff = reference_deviation(reference.env, reference)
         timings.max_mean_diff = max(timings.max_mean_diff, mean_diff)
         timings.max_std_diff = max(timings.max_std_diff, std_diff)
 
 
-def benchmark(n_nodes: int, regime: str, episodes: int, seed: int) -> Timings:
-    """Time ``episodes`` episodes at K = ``n_nodes`` in ``regime`` after ``WARMUP_EPISODES`` untimed ones."""
-    env, reference_env = make_env(n_nodes, regime), make_env(n_nodes, regime)
-    reference = SklearnRefitReference(reference_env)
+def benchmark(n_nodes: int, regimes: list[str], episodes: int, seed: int, with_reference: bool) -> list[Timings]:
+    """Time ``episodes`` episodes per regime at K = ``n_nodes``, regimes alternating, after untimed warm-ups."""
+    envs = {regime: make_env(n_nodes, regime) for regime in regimes}
+    references = {regime: SklearnRefitReference(make_env(n_nodes, regime)) if with_reference else None
+                  for regime in regimes}  # fmt: skip
+    rngs = {regime: np.random.default_rng([seed, n_nodes]) for regime in regimes}
+    timings = {regime: Timings(n_nodes, regime) for regime in regimes}
+    for episode in range(-WARMUP_EPISODES, episodes):
+        for regime in regimes:
+            warmup = episode < 0
+            episode_seed = seed + (WARMUP_SEED_OFFSET - episode if warmup else episode)
+            run_episode(envs[regime], references[regime], episode_seed, rngs[regime],
+                        None if warmup else timings[regime])  # fmt: skip
+    for regime in regimes:
+        envs[regime].close()
+        reference = references[regime]
+        if reference is not None:
+            reference.env.close()
+    return [timings[regime] for regime in regimes]
+
+
+def belief_class_at(revision: str) -> type:
+    """``TargetBeliefs`` as ``envs/belief.py`` defines it at git ``revision``, loaded into a module of its own."""
+    source = subprocess.run(["git", "show", f"{revision}:{BELIEF_PATH}"], cwd=REPOSITORY, check=True,
+                            capture_output=True, text=True).stdout  # fmt: skip
+    module = types.ModuleType(f"belief_at_{revision}")
+    exec(compile(source, f"{revision}:{BELIEF_PATH}", "exec"), module.__dict__)  # noqa: S102 (our own history)
+    return module.TargetBeliefs
+
+
+def with_belief(env: PersistentMonitoringEnv, belief_class: type) -> PersistentMonitoringEnv:
+    """``env`` with its team and per-agent beliefs replaced by ``belief_class`` instances of the same keywords."""
+
+    def replace(belief: Any) -> Any:
+        return belief_class(belief.n_targets, belief.space_length_scale, belief.time_length_scale, belief.window,
+                            belief.jitter)  # fmt: skip
+
+    env._belief = replace(env._belief)
+    env._agent_beliefs = [replace(belief) for belief in env._agent_beliefs]
+    return env
+
+
+def timed_step(env: PersistentMonitoringEnv, actions: dict[str, int]) -> tuple[Any, int]:
+    """``env.step(actions)``'s observations and its wall time (ns)."""
+    start = time.perf_counter_ns()
+    observations, *_ = env.step(actions)
+    return observations, time.perf_counter_ns() - start
+
+
+def benchmark_versions(
+    n_nodes: int, regime: str, episodes: int, seed: int, revision: str, earlier_class: type
+) -> VersionTimings:
+    """Today's belief against ``revision``'s: two envs in lockstep, stepped alternately, first one then the other."""
+    env, earlier = make_env(n_nodes, regime), with_belief(make_env(n_nodes, regime), earlier_class)
     rng = np.random.default_rng([seed, n_nodes])
-    for episode in range(WARMUP_EPISODES):
-        run_episode(env, reference, seed + WARMUP_SEED_OFFSET + episode, rng, None)
-    timings = Timings(n_nodes, regime)
-    for episode in range(episodes):
-        run_episode(env, reference, seed + episode, rng, timings)
+    timings = VersionTimings(n_nodes, regime, revision)
+    for episode in range(-WARMUP_EPISODES, episodes):
+        episode_seed = seed + (WARMUP_SEED_OFFSET - episode if episode < 0 else episode)
+        observations, _ = env.reset(seed=episode_seed)
+        earlier.reset(seed=episode_seed)
+        ours, theirs = [], []
+        while env.agents:
+            actions = random_actions(observations, rng)
+            if len(ours) % 2:  # alternate which version goes first
+                _, earlier_ns = timed_step(earlier, actions)
+                observations, step_ns = timed_step(env, actions)
+            else:
+                observations, step_ns = timed_step(env, actions)
+                _, earlier_ns = timed_step(earlier, actions)
+            ours.append(step_ns)
+            theirs.append(earlier_ns)
+        if episode < 0:
+            continue
+        times = [env.time, env.time + env.horizon]
+        for got, want in zip(env._belief.predict_at_query_points(times),
+                             earlier._belief.predict_at_query_points(times), strict=True):  # fmt: skip
+            timings.max_diff = max(timings.max_diff, float(np.abs(got - want).max()))
+        timings.step_ns += ours
+        timings.earlier_step_ns += theirs
+        timings.last_steps_ns += ours[-LAST_STEPS:]
+        timings.earlier_last_steps_ns += theirs[-LAST_STEPS:]
     env.close()
-    reference_env.close()
+    earlier.close()
     return timings
+
+
+def version_lines(results: list[VersionTimings]) -> list[str]:
+    """Today's belief against the earlier revision's: medians over whole episodes and over the last five steps."""
+    lines = []
+    for r in results:
+        median, earlier = np.median(r.step_ns) / NS_PER_MS, np.median(r.earlier_step_ns) / NS_PER_MS
+        last, earlier_last = np.median(r.last_steps_ns) / NS_PER_MS, np.median(r.earlier_last_steps_ns) / NS_PER_MS
+        lines.append(
+            f"  K={r.n_nodes}, {r.regime}: median step {median:.3f} ms (belief of {r.revision}: {earlier:.3f} ms, "
+            f"{earlier / median:.2f}x), last five {last:.3f} ms ({earlier_last:.3f} ms, {earlier_last / last:.2f}x), "
+            f"predictions differ by at most {r.max_diff:.1e} ({len(r.step_ns)} steps)"
+        )
+    return lines
 
 
 def header(args: argparse.Namespace) -> str:
@@ -240,7 +353,7 @@ def header(args: argparse.Namespace) -> str:
 
 
 def markdown_table(results: list[Timings]) -> str:
-    """The results as a Markdown table, one row per K."""
+    """The results as a Markdown table, one row per K and regime (reference columns empty without a reference)."""
     lines = [
         "| K | regime | ours median step (ms) | last-five median (ms) | ours reset (ms) "
         "| ours amortised incl. reset (ms/step) | sklearn-refit reference step (ms) "
@@ -248,10 +361,10 @@ def markdown_table(results: list[Timings]) -> str:
         "|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
+        reference = f"{r.median_reference_step_ms():.3f} | {r.speedup():.1f}x" if r.reference_step_ns else "- | -"
         lines.append(
             f"| {r.n_nodes} | {r.regime} | {r.median_step_ms():.3f} | {r.median_last_steps_ms():.3f} "
-            f"| {r.median_reset_ms():.2f} | {r.amortised_step_ms():.3f} | {r.median_reference_step_ms():.3f} "
-            f"| {r.speedup():.1f}x |"
+            f"| {r.median_reset_ms():.2f} | {r.amortised_step_ms():.3f} | {reference} |"
         )
     return "\n".join(lines)
 
@@ -260,6 +373,8 @@ def ratio_lines(results: list[Timings]) -> list[str]:
     """Speed-ups per K, and the reference's largest deviation from the env's belief."""
     lines = ["Ratios (median reference step / median ours step):"]
     for r in results:
+        if not r.reference_step_ns:
+            continue
         lines.append(
             f"  K={r.n_nodes}, {r.regime}: {r.median_reference_step_ms():.3f} / {r.median_step_ms():.3f} = "
             f"{r.speedup():.1f}x ({len(r.step_ns)} steps, {len(r.reset_ns)} resets)"
@@ -277,6 +392,8 @@ def ratio_lines(results: list[Timings]) -> list[str]:
             )
     lines.append("Reference vs env belief at each episode's last step (max abs difference):")
     for r in results:
+        if not r.reference_step_ns:
+            continue
         lines.append(f"  K={r.n_nodes}, {r.regime}: mean {r.max_mean_diff:.2e}, std {r.max_std_diff:.2e}")
     return lines
 
@@ -288,6 +405,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="timed episodes per K and regime")
     parser.add_argument("--regimes", nargs="+", choices=list(REGIMES), default=list(REGIMES), help="regimes timed")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="first episode seed; actions derive from it")
+    parser.add_argument("--against", metavar="REV", help="also time the belief of this git revision beside today's")
+    parser.add_argument("--skip-reference", action="store_true", help="do not run the scikit-learn refit reference")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
@@ -298,12 +417,24 @@ def main(argv: list[str] | None = None) -> None:
     """Run the benchmark and print the header, the table and the ratios."""
     args = parse_args(argv)
     print(header(args))
+    print(f"load average at the start: {os.getloadavg()[0]:.2f}")
     print()
     with threadpool_limits(limits=1):
-        results = [benchmark(n, regime, args.episodes, args.seed) for n in args.nodes for regime in args.regimes]
+        results = [
+            timing
+            for n in args.nodes
+            for timing in benchmark(n, args.regimes, args.episodes, args.seed, not args.skip_reference)
+        ]
+        earlier_class = belief_class_at(args.against) if args.against else None
+        versions = [benchmark_versions(n, regime, args.episodes, args.seed, args.against, earlier_class)
+                    for n in args.nodes for regime in args.regimes] if earlier_class else []  # fmt: skip
     print(markdown_table(results))
     print()
     print("\n".join(ratio_lines(results)))
+    if versions:
+        print(f"Today's belief against the belief of {args.against} (same process, stepped alternately):")
+        print("\n".join(version_lines(versions)))
+    print(f"load average at the end: {os.getloadavg()[0]:.2f} (1 min), {os.getloadavg()[1]:.2f} (5 min)")
 
 
 if __name__ == "__main__":

@@ -13,9 +13,13 @@ sample did not detect), so the work is shared: the *shared* rows U (members of a
 inverse kernel matrix ``P = (K_UU + jitter I)^-1``, updated by block formulas when rows are appended (Schur
 complement) and when the oldest leave the window (inverse of a leading block). Target ``j``'s member set is U less
 the shared rows it does not own (``D_j``) plus its own rows outside U (``H_j``); both are small, and its posterior
-follows from ``P`` by two exact block steps (dropping ``D_j`` from U by the inverse of ``P``'s ``D_j`` block, then
-adding ``H_j`` by its Schur complement), folded into a small per-target matrix. A prediction at Q points then costs
-one ``n_U x n_U`` by ``n_U x Q`` product for all targets, not one per target.
+follows from ``P`` by one exact correction: a quadratic form in ``|D_j| + |H_j|`` values, whose matrix is the inverse
+of one small block gathered from a matrix that all targets share (see ``_Solver``). A prediction at Q points then
+costs one ``n_U x n_U`` by ``n_U x Q`` product for all targets, not one per target.
+
+The kernel between the rows and the query points at a time is kept until the next prediction at the query points:
+the env predicts at the step's time before and after the step's rows are added, and the second prediction computes
+the kernel of the new rows only (the exponential is the costliest part of a prediction).
 """
 
 from __future__ import annotations
@@ -30,12 +34,25 @@ GP_JITTER = 1e-6
 # Incremental inverse updates accumulate round-off; a fresh inverse every this many updates bounds the drift
 # (measured: < 1e-10 after 500 steps without it, so this is a safety margin, not a correction that matters).
 REFRESH_INTERVAL = 256
+# Up to this many entries (targets x rows^2) the per-target inverses are formed directly (``_DenseSolver``): at the
+# default regime's tables (about 20-40 rows) that costs fewer numpy calls than the shared folds, measured beside them.
+DENSE_SOLVER_MAX_ENTRIES = 8 * 40**2
 
 
 def matern32(scaled_sq_dist: np.ndarray) -> np.ndarray:
     """Matérn nu=1.5 correlation ``(1 + sqrt(3) r) exp(-sqrt(3) r)`` of squared scaled distances ``r^2``."""
-    r = SQRT3 * np.sqrt(scaled_sq_dist)
-    return (1.0 + r) * np.exp(-r)
+    return _matern32_in_place(np.array(scaled_sq_dist, dtype=float))
+
+
+def _matern32_in_place(scaled_sq_dist: np.ndarray, decay: np.ndarray | None = None) -> np.ndarray:
+    """:func:`matern32` written over its (float) argument; ``decay``, of its shape, is overwritten if given."""
+    r = np.sqrt(scaled_sq_dist, out=scaled_sq_dist)
+    r *= SQRT3
+    decay = np.negative(r, out=decay)
+    np.exp(decay, out=decay)
+    r += 1.0
+    r *= decay
+    return r
 
 
 class TargetBeliefs:
@@ -62,6 +79,7 @@ class TargetBeliefs:
         self.window = window
         self.jitter = jitter
         self.query_points = np.empty((0, 2))
+        self._scratch = _Scratch()
         self.reset()
 
     def set_query_points(self, xy: np.ndarray) -> None:
@@ -71,6 +89,7 @@ class TargetBeliefs:
         """
         self.query_points = np.asarray(xy, dtype=float)
         self._row_query_sq_dist = self._sq_dist_to_query(self.rows)
+        self._query_kernels.clear()
 
     def _sq_dist_to_query(self, rows: np.ndarray) -> np.ndarray:
         return ((rows[:, None, :2] - self.query_points[None, :, :]) ** 2).sum(-1)
@@ -84,8 +103,13 @@ class TargetBeliefs:
         self.shared = np.empty(0, dtype=bool)
         self.shared_precision = np.empty((0, 0))
         self._row_query_sq_dist = np.empty((0, len(self.query_points)))
-        self._solver: _Solver | None = None
+        self._solver: _Solver | _DenseSolver | None = None
         self._updates = 0
+        # Rows forgotten since the reset: a row's number since the reset is this plus its position in the table.
+        self._n_forgotten = 0
+        # The last prediction at the query points, per time: (number of its first row since the reset, its kernel
+        # block (rows, Q)); the rows are still the table's while they have not been forgotten.
+        self._query_kernels: dict[float, tuple[int, np.ndarray]] = {}
 
     @property
     def n_rows(self) -> int:
@@ -149,6 +173,7 @@ class TargetBeliefs:
         self.member = self.member[:, n_old:]
         self.shared = self.shared[n_old:]
         self._row_query_sq_dist = self._row_query_sq_dist[n_old:]
+        self._n_forgotten += n_old
         self._after_update()
 
     def _after_update(self) -> None:
@@ -173,7 +198,28 @@ class TargetBeliefs:
         times = np.asarray(times, dtype=float)
         d_time = (self.rows[:, 2:3] - times[None, :]) ** 2 / self.time_length_scale**2
         scaled = row_sq_dist_space[:, None, :] / self.space_length_scale**2 + d_time[:, :, None]
-        return matern32(scaled).reshape(self.n_rows, len(times) * row_sq_dist_space.shape[1])
+        return _matern32_in_place(scaled).reshape(self.n_rows, len(times) * row_sq_dist_space.shape[1])
+
+    def _query_kernel(self, times: ArrayLike) -> np.ndarray:
+        """:meth:`cross_covariance` at the query points, reusing the rows of the last call at an equal time.
+
+        :param times: (T,) query times
+        :return: (n, T * Q) kernel values, time-major
+        """
+        times = np.asarray(times, dtype=float)
+        n_query = len(self.query_points)
+        cross = np.empty((self.n_rows, len(times), n_query))
+        kept: dict[float, tuple[int, np.ndarray]] = {}
+        for i, t in enumerate(times.tolist()):
+            first, block = self._query_kernels.get(t, (self._n_forgotten, cross[:0, 0]))
+            reused = min(max(first + len(block) - self._n_forgotten, 0), self.n_rows)
+            cross[:reused, i] = block[len(block) - reused :]
+            scaled = np.divide(self._row_query_sq_dist[reused:], self.space_length_scale**2, out=cross[reused:, i])
+            scaled += (self.rows[reused:, 2:3] - t) ** 2 / self.time_length_scale**2
+            _matern32_in_place(scaled, self._scratch.get("decay", scaled.shape))
+            kept[t] = (self._n_forgotten, cross[:, i])
+        self._query_kernels = kept
+        return cross.reshape(self.n_rows, len(times) * n_query)
 
     def predict_from_cross(self, cross: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of every target at query points, from :meth:`cross_covariance`.
@@ -181,12 +227,13 @@ class TargetBeliefs:
         :return: mean (N, Q) and variance (N, Q)
         """
         if self._solver is None:
-            self._solver = _Solver(self)
-        return self._solver.predict(cross)
+            small = self.n_targets * self.n_rows**2 <= DENSE_SOLVER_MAX_ENTRIES
+            self._solver = _DenseSolver(self) if small else _Solver(self)
+        return self._solver.predict(cross, self._scratch)
 
     def predict_at_query_points(self, times: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at the query points for each time in ``times``: (N, T * Q), time-major."""
-        return self.predict_from_cross(self.cross_covariance(self._row_query_sq_dist, times))
+        return self.predict_from_cross(self._query_kernel(times))
 
     def predict(self, xy: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of every target at points ``xy`` (Q, 2) at time ``t``."""
@@ -205,82 +252,96 @@ class TargetBeliefs:
 class _Solver:
     """What every prediction from one state of the table shares: the shared rows' weights and per-target folds.
 
-    For target j, with u = P k_U (k the kernel between the rows and a query point):
+    For target j, with u = P k_U (k the kernel between the rows and a query point), its non-member shared rows D and
+    its own rows H outside U: adding H to U (Schur complement ``S = K_HH + jitter I - K_HU P K_UH``, residual
+    ``r = k_H - K_HU u``) and then dropping D (the inverse of the D block of the precision of U and H) give
 
-    - dropping its non-member shared rows D from U: ``k_R^T K_RR^-1 k_R = k_U^T u - u_D^T A^-1 u_D``, ``A = P_DD``,
-      and the weights of R are ``w = u - P_:D A^-1 u_D``;
-    - adding its own rows H outside U: with ``r = k_H - K_HU w`` and ``S = K_HH - K_HU (P - P_:D A^-1 P_D:) K_UH``
-      (jittered), the variance is ``1 - k_R^T K_RR^-1 k_R - r^T S^-1 r`` and the mean ``c^T k_U + g^T S^-1 r``,
-      ``c = K_RR^-1 y_R`` (zero on D), ``g = y_H - K_HU c``.
+        ``k_R^T K_RR^-1 k_R = k_U^T u - x^T B^-1 x``,  ``x = [u_D; r]``,  ``B = [[P_DD, -Y_DH], [-Y_DH^T, -S]]``,
 
-    Both are quadratic and linear forms in ``x = [u_D; k_H - K_HU u]`` (``r = x_H + K_HU P_:D A^-1 u_D``), so each
-    target keeps one small matrix ``M`` and vector ``m`` over its rows of x, padded to a common size.
+    ``Y = P K_UH``. ``B`` is a block of one matrix over all dropped and extra rows (the Schur complement of all extra
+    rows holds every ``S``), so each target gathers its own and one batched inverse gives every ``B^-1``. The mean is
+    the same form with the observed values in place of one ``k``: ``c^T k_U - (B^-1 x(y))^T x``, ``c = P y_U``.
 
     :param beliefs: the table
     """
 
     def __init__(self, beliefs: TargetBeliefs) -> None:
-        member, rows, precision = beliefs.member, beliefs.rows, beliefs.shared_precision
+        member, rows, precision, values = beliefs.member, beliefs.rows, beliefs.shared_precision, beliefs.values
         self.precision = precision
         self.shared = np.flatnonzero(beliefs.shared)
         self.extra = np.flatnonzero(~beliefs.shared & member.any(0))  # rows outside U that some target owns
+        self.active = np.asarray(member.any(1))
         shared_member = member[:, self.shared]
         self.dropped = np.flatnonzero(~shared_member.all(0))  # positions in U that some target does not own
-        self.active = member.any(1)
-        # Per target, its dropped rows (positions in self.dropped) and own extra rows (positions in self.extra),
-        # padded to common widths; padding is masked out of every matrix below.
-        d_pos, d_mask = _padded(~shared_member[:, self.dropped])
-        h_pos, h_mask = _padded(member[:, self.extra])
-        d_u = self.dropped[d_pos]  # (N, d) positions in U
-        d_pair = d_mask[:, :, None] & d_mask[:, None, :]
-        h_pair = h_mask[:, :, None] & h_mask[:, None, :]
-        a_inv = _masked_inverse(precision[d_u[:, :, None], d_u[:, None, :]], d_pair)  # (N, d, d)
-        weighted_values = beliefs.values[:, self.shared] @ precision  # (N, n_U): P y_U
-        dropped_weights = np.take_along_axis(weighted_values, d_u, axis=1) * d_mask
-        shift = np.einsum("jde,je->jd", a_inv, dropped_weights)
-        self.coefficients = weighted_values - np.einsum("ujd,jd->ju", precision[:, d_u], shift)  # c, zero on D
-        k_hu = beliefs.kernel(rows[self.extra], rows[self.shared])
-        self.k_hu_p = k_hu @ precision
-        k_hh = beliefs._jittered_kernel(rows[self.extra])
-        own_k_hu_p = self.k_hu_p[h_pos]  # (N, h, n_U)
-        own_k_hu = k_hu[h_pos]
-        bd = np.take_along_axis(own_k_hu_p, np.broadcast_to(d_u[:, None, :], (*h_pos.shape, d_u.shape[1])), axis=2)
-        bd = bd * (h_mask[:, :, None] & d_mask[:, None, :])
-        bd_a_inv = bd @ a_inv
-        schur = (k_hh[h_pos[:, :, None], h_pos[:, None, :]] - own_k_hu_p @ own_k_hu.transpose(0, 2, 1)
-                 + bd_a_inv @ bd.transpose(0, 2, 1))  # fmt: skip
-        s_inv = _masked_inverse(schur, h_pair)
-        own_values = np.take_along_axis(beliefs.values[:, self.extra], h_pos, axis=1)
-        g = (own_values - np.einsum("jhu,ju->jh", own_k_hu, self.coefficients)) * h_mask
-        n_d, n_h = d_pos.shape[1], h_pos.shape[1]
-        transform = np.broadcast_to(np.eye(n_d + n_h), (len(member), n_d + n_h, n_d + n_h)).copy()
-        transform[:, n_d:, :n_d] = bd_a_inv
-        inner = np.zeros_like(transform)
-        inner[:, :n_d, :n_d] = -a_inv
-        inner[:, n_d:, n_d:] = s_inv
-        self.quadratic = transform.transpose(0, 2, 1) @ inner @ transform
-        linear = np.concatenate([np.zeros((len(member), n_d)), np.einsum("jhk,jk->jh", s_inv, g)], axis=1)
-        self.linear = np.einsum("jba,jb->ja", transform, linear)
-        self.index = np.concatenate([d_pos, len(self.dropped) + h_pos], axis=1)
+        self.coefficients = values[:, self.shared] @ precision  # (N, n_U): P y_U (values are 0 off the members)
+        # Per target, its folded rows: dropped shared rows it does not own, then extra rows it owns (a target
+        # without rows keeps the prior and folds nothing).
+        folded = np.concatenate([~shared_member[:, self.dropped], member[:, self.extra]], axis=1) & self.active[:, None]
+        self.index, mask = _padded(folded)
+        if not self.index.shape[1]:
+            return
+        k_ux = beliefs.kernel(rows[self.shared], rows[self.extra])
+        p_k_ux = precision @ k_ux  # Y for every extra row
+        self.k_xu_p = p_k_ux.T
+        schur = beliefs._jittered_kernel(rows[self.extra]) - k_ux.T @ p_k_ux
+        y_d = p_k_ux[self.dropped]
+        joint = np.block([[precision[np.ix_(self.dropped, self.dropped)], -y_d], [-y_d.T, -schur]])
+        self.fold = _masked_inverse(joint[self.index[:, :, None], self.index[:, None, :]], mask)  # (N, w, w): B^-1
+        x_values = np.concatenate(
+            [self.coefficients[:, self.dropped], values[:, self.extra] - self.coefficients @ k_ux], axis=1
+        )
+        own_x_values = np.take_along_axis(x_values, self.index, axis=1)
+        self.fold_values = (self.fold @ own_x_values[:, :, None])[:, :, 0]  # (N, w): B^-1 x(y)
 
-    def predict(self, cross: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q)."""
-        n_targets, n_query = len(self.active), cross.shape[1]
-        k_u = cross[self.shared]
-        u = self.precision @ k_u
-        base = (k_u * u).sum(0)
-        x = np.concatenate([u[self.dropped], cross[self.extra] - self.k_hu_p @ k_u])
+    def predict(self, cross: np.ndarray, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q).
+
+        :param scratch: where the two n_U x Q intermediates are written
+        """
+        k_u = np.take(cross, self.shared, axis=0, out=scratch.get("k_u", (len(self.shared), cross.shape[1])))
+        u = np.matmul(self.precision, k_u, out=scratch.get("u", k_u.shape))
+        mean = self.coefficients @ k_u
+        var = np.repeat(1.0 - np.einsum("uq,uq->q", k_u, u)[None], len(self.active), axis=0)
         if self.index.shape[1]:
+            x = np.concatenate([u[self.dropped], cross[self.extra] - self.k_xu_p @ k_u])
             gathered = x[self.index]  # (N, width, Q)
-            correction = (gathered * (self.quadratic @ gathered)).sum(1)
-            mean = self.coefficients @ k_u + (self.linear[:, None, :] @ gathered)[:, 0]
-        else:
-            correction = np.zeros((n_targets, n_query))
-            mean = self.coefficients @ k_u
-        var = 1.0 - base[None] - correction
+            var += np.einsum("jwq,jwq->jq", gathered, self.fold @ gathered)
+            mean -= (self.fold_values[:, None, :] @ gathered)[:, 0]
         mean[~self.active] = 0.0
         var[~self.active] = 1.0
-        return mean, np.clip(var, 0.0, 1.0)
+        return mean, np.clip(var, 0.0, 1.0, out=var)
+
+
+class _DenseSolver:
+    """Every target's own inverse kernel matrix, formed from scratch: the cheaper path for small tables.
+
+    Target j's matrix covers all rows, with its non-member rows replaced by independent unit-variance dummies (zeroed
+    after the inverse), so that all targets share one (N n, n) by (n, Q) product per prediction.
+
+    :param beliefs: the table
+    """
+
+    def __init__(self, beliefs: TargetBeliefs) -> None:
+        member = beliefs.member
+        own = member[:, :, None] & member[:, None, :]
+        blocks = np.where(own, beliefs._jittered_kernel(beliefs.rows), 0.0)
+        diagonal = np.arange(beliefs.n_rows)
+        blocks[:, diagonal, diagonal] += ~member
+        self.precision = np.linalg.inv(blocks) * own  # (N, n, n)
+        self.coefficients = (self.precision @ beliefs.values[:, :, None])[:, :, 0]  # (N, n): K_j^-1 y_j
+        self.active = np.asarray(member.any(1))
+
+    def predict(self, cross: np.ndarray, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q).
+
+        :param scratch: unused (the interface of ``_Solver.predict``)
+        """
+        n_targets, n_rows = self.precision.shape[:2]
+        weighted = (self.precision.reshape(n_targets * n_rows, n_rows) @ cross).reshape(n_targets, n_rows, len(cross.T))
+        var = 1.0 - np.einsum("jaq,aq->jq", weighted, cross)
+        mean = self.coefficients @ cross
+        var[~self.active] = 1.0
+        return mean, np.clip(var, 0.0, 1.0, out=var)
 
 
 def _padded(owned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -293,9 +354,29 @@ def _padded(owned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return positions, mask
 
 
-def _masked_inverse(blocks: np.ndarray, pair: np.ndarray) -> np.ndarray:
-    """Inverses of the (N, w, w) ``blocks`` restricted to the entries ``pair`` marks, zero elsewhere."""
-    width = blocks.shape[-1]
-    padding = ~np.diagonal(pair, axis1=1, axis2=2)  # (N, w): padded positions get a unit diagonal
-    filled = np.where(pair, blocks, 0.0) + padding[:, :, None] * np.eye(width)
+def _masked_inverse(blocks: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Inverses of the (N, w, w) ``blocks`` restricted to the positions ``mask`` (N, w) marks, zero elsewhere."""
+    pair = mask[:, :, None] & mask[:, None, :]
+    filled = np.where(pair, blocks, 0.0)
+    target, position = np.nonzero(~mask)
+    filled[target, position, position] = 1.0  # padded positions: a unit diagonal keeps the block invertible
     return np.linalg.inv(filled) * pair
+
+
+class _Scratch:
+    """Reusable buffers for a prediction's large intermediates, by name.
+
+    A fresh array of a few hundred kB costs page faults (glibc returns freed memory of that size to the system),
+    which measured here as much as the arithmetic on it; these buffers grow and are kept instead.
+    """
+
+    def __init__(self) -> None:
+        self.buffers: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """An uninitialised float array of ``shape`` that the next ``get`` of ``name`` overwrites."""
+        size = int(np.prod(shape))
+        buffer = self.buffers.get(name)
+        if buffer is None or buffer.size < size:
+            buffer = self.buffers[name] = np.empty(max(size, 2 * (0 if buffer is None else buffer.size)))
+        return buffer[:size].reshape(shape)

@@ -306,3 +306,59 @@ def test_add_of_no_rows_changes_nothing():
     beliefs.add(np.empty((0, 3)), np.empty((N_TARGETS, 0)), np.empty((N_TARGETS, 0), dtype=bool))
     np.testing.assert_array_equal(beliefs.rows, before.rows)
     np.testing.assert_array_equal(beliefs.shared_precision, before.shared_precision)
+
+
+def dense_prediction(beliefs: TargetBeliefs, times: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance (N, T * Q) at the query points from one dense solve per target on its member rows."""
+    xy = beliefs.query_points
+    points = np.vstack([np.column_stack([xy, np.full(len(xy), t)]) for t in times])
+    mean, var = np.zeros((beliefs.n_targets, len(points))), np.ones((beliefs.n_targets, len(points)))
+    for j in range(beliefs.n_targets):
+        own = beliefs.member[j]
+        if own.any():
+            rows = beliefs.rows[own]
+            kernel = Matern(length_scale=[beliefs.space_length_scale] * 2 + [beliefs.time_length_scale], nu=1.5)
+            cross = kernel(rows, points)
+            solved = np.linalg.solve(kernel(rows) + beliefs.jitter * np.eye(len(rows)),
+                                     np.column_stack([beliefs.values[j][own], cross]))  # fmt: skip
+            mean[j], var[j] = cross.T @ solved[:, 0], 1.0 - (cross * solved[:, 1:]).sum(0)
+    return mean, np.clip(var, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("n_nodes", [100, 400])
+def test_calibrated_episode_tables_match_a_dense_solve(n_nodes):
+    """Every step of a calibrated-regime episode (both solver paths, the kernel kept between predictions): 1e-9."""
+    from compass_sb3.envs import persistent_monitoring_v0
+
+    env = persistent_monitoring_v0.parallel_env(n_nodes=n_nodes, **persistent_monitoring_v0.CALIBRATED_REGIME)
+    rng = np.random.default_rng(n_nodes)
+    observations, _ = env.reset(seed=3)
+    solvers = set()
+    while env.agents:
+        actions = {agent: int(rng.choice(np.flatnonzero(obs["action_mask"]))) for agent, obs in observations.items()}
+        observations, *_ = env.step(actions)
+        beliefs = env._belief
+        times = [env.time, env.time + env.horizon]
+        for got, want in zip(beliefs.predict_at_query_points(times), dense_prediction(beliefs, times), strict=True):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+        solvers.add(type(beliefs._solver).__name__)
+    assert solvers == {"_DenseSolver", "_Solver"}  # the table grew past the dense path's size
+    assert (~beliefs.shared).any() and (~beliefs.member[:, beliefs.shared]).any()  # both kinds of fold occur
+
+
+def test_kept_query_kernel_equals_a_fresh_one():
+    """The kernel reused from the last prediction at an equal time, across adds and forgets, is the kernel."""
+    rng = np.random.default_rng(16)
+    beliefs = make_beliefs()
+    beliefs.set_query_points(rng.random((12, 2)))
+    t = 0.0
+    for _ in range(25):
+        rows, values, member = random_batch(rng, t)
+        t = rows[-1, 2]
+        beliefs.predict_at_query_points([t])
+        beliefs.add(rows, values, member)
+        beliefs.forget_before(t - WINDOW * rng.uniform(0.2, 1.0))
+        kept = beliefs._query_kernel([t, t + 0.2])
+        fresh = beliefs.cross_covariance(beliefs._row_query_sq_dist, [t, t + 0.2])
+        np.testing.assert_array_equal(kept, fresh)
+        t += 0.05

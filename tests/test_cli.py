@@ -24,12 +24,13 @@ from tensorboard.plugins.hparams import plugin_data_pb2
 from compass_sb3 import CompassPPO, demo, make_vec_env
 from compass_sb3.callbacks import AtomicEvalCallback
 from compass_sb3.cli import main as cli_main
+from compass_sb3.config_files import ConfigError
 from compass_sb3.enjoy import find_model
 from compass_sb3.enjoy import main as enjoy_main
 from compass_sb3.process import BLAS_THREAD_VARIABLES
 from compass_sb3.registration import env_constructor, resolve_env_kwargs
 from compass_sb3.train import main as train_main
-from compass_sb3.zoo import ConfigError, load_hyperparameters, parse_block
+from compass_sb3.zoo import load_hyperparameters, parse_block
 
 CONFIGS = Path(__file__).parents[1] / "zoo_configs"
 COMPASS_YML = CONFIGS / "compass.yml"

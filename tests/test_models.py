@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from compass_sb3 import evaluation
+from compass_sb3.config_files import read_blocks
 from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.manifest import MODELS_DIR, read_manifest, shipped_model, verify
 from compass_sb3.policies import CompassPolicy
 from compass_sb3.ppo import CompassPPO
 from compass_sb3.registration import PAPER_SETTING
-from compass_sb3.zoo import parse_policy_kwargs, read_blocks
+from compass_sb3.zoo import parse_policy_kwargs
 
 ENTRIES = read_manifest()
 # Issue 29: models/ keeps at most 8 models.

@@ -11,17 +11,11 @@ import torch
 import yaml
 
 from compass_sb3 import CompassPPO, make_vec_env
+from compass_sb3.config_files import ConfigError, parse_override
 from compass_sb3.registration import ENV_IDS, env_constructor
 from compass_sb3.train import build_parser
 from compass_sb3.train import main as train_main
-from compass_sb3.zoo import (
-    ZOO_KEYS,
-    ConfigError,
-    load_hyperparameters,
-    parse_block,
-    parse_override,
-    parse_policy_kwargs,
-)
+from compass_sb3.zoo import ZOO_KEYS, load_hyperparameters, parse_block, parse_policy_kwargs
 
 CONFIGS = Path(__file__).parents[1] / "zoo_configs"
 COMPASS_YML = CONFIGS / "compass.yml"

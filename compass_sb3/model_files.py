@@ -150,7 +150,7 @@ def _observation_space(entry: dict[str, Any], data: dict[str, Any]) -> spaces.Di
     boxes = BOX.findall(text)
     if len(boxes) != text.count("Box("):
         raise ValueError("the observation space holds a space other than a Box of scalar bounds")
-    built = {}
+    built: dict[str, spaces.Space] = {}
     for key, low, high, shape, dtype in boxes:
         if dtype not in BOX_DTYPES:
             raise ValueError(f"{key}: dtype {dtype!r} is not one of {BOX_DTYPES}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 # The paper's default setting (Section V-A): K, M, N, B.
@@ -24,7 +24,7 @@ ENV_IDS: dict[str, dict[str, Any]] = {
 }
 
 
-def _env_class() -> type:
+def _env_constructor() -> Callable[..., Any]:
     from compass_sb3.envs.persistent_monitoring_v0 import PersistentMonitoringEnv
 
     return PersistentMonitoringEnv
@@ -38,11 +38,11 @@ def check_env_id(env_id: str) -> None:
 
 def env_keywords() -> dict[str, Any]:
     """Every keyword of ``persistent_monitoring_v0.parallel_env`` with its default."""
-    parameters = inspect.signature(_env_class().__init__).parameters
-    return {name: p.default for name, p in parameters.items() if name != "self"}
+    parameters = inspect.signature(_env_constructor()).parameters
+    return {name: p.default for name, p in parameters.items()}
 
 
-def check_env_kwargs(env_kwargs: dict[str, Any], where: str = "env_kwargs") -> None:
+def check_env_kwargs(env_kwargs: Mapping[str, Any], where: str = "env_kwargs") -> None:
     """Refuse keywords the env does not take, in one line naming them and ``where`` they came from."""
     unknown = sorted(set(env_kwargs) - set(env_keywords()))
     if unknown:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -123,8 +124,11 @@ def optimize(
     config = experiment.hyperparameters
     n_timesteps, seed = experiment.n_timesteps, experiment.seed
     d_model_choices(config.algo_kwargs.get("policy_kwargs", {}))  # before any env exists
-    samplers = {"random": optuna.samplers.RandomSampler, "tpe": optuna.samplers.TPESampler}
-    pruners = {
+    samplers: dict[str, Callable[..., Any]] = {
+        "random": optuna.samplers.RandomSampler,
+        "tpe": optuna.samplers.TPESampler,
+    }
+    pruners: dict[str, Callable[[], Any]] = {
         "halving": optuna.pruners.SuccessiveHalvingPruner,
         "median": lambda: optuna.pruners.MedianPruner(
             n_startup_trials=MEDIAN_PRUNER_STARTUP_TRIALS, n_warmup_steps=MEDIAN_PRUNER_WARMUP_EVALUATIONS

@@ -25,7 +25,6 @@ import ast
 import functools
 import importlib
 import inspect
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -105,8 +104,8 @@ class Hyperparameters:
     policy: str
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     algo_kwargs: dict[str, Any] = field(default_factory=dict)
-    env_wrappers: list[Callable] = field(default_factory=list)
-    vec_env_wrappers: list[Callable] = field(default_factory=list)
+    env_wrappers: list[functools.partial] = field(default_factory=list)
+    vec_env_wrappers: list[functools.partial] = field(default_factory=list)
     callbacks: list[Any] = field(default_factory=list)
     raw: dict[str, Any] = field(default_factory=dict)
 

@@ -19,6 +19,9 @@ fixes what SuperSuit 3.11's own ``concat_vec_envs_v1`` + ``SB3VecEnvWrapper`` ge
   ``close()`` hung at exit while ``multiprocessing`` waited for them; the env copies still open are closed first.
 - **render_mode** and ``get_attr``/``set_attr``/``env_method``: answered here (in one process they reach the
   PettingZoo env of each index; across processes only ``render_mode`` can be answered).
+
+``make_vec_env(..., backend="ray")`` puts the copies in Ray actors instead (:mod:`compass_sb3.ray_vec_env`, each
+actor holds a :class:`CompassVecEnv` of its chunk); this module does not import Ray.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import atexit
 import functools
 import weakref
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pettingzoo import ParallelEnv
@@ -38,7 +41,12 @@ from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.process import limit_blas_threads
 from compass_sb3.validation import is_integer, require
 
+if TYPE_CHECKING:
+    from compass_sb3.ray_vec_env import RayVecEnv
+
 ParallelEnvFactory = Callable[[], ParallelEnv]
+# Where make_vec_env steps the copies: SuperSuit's vectors here or in worker processes, or Ray actors.
+VEC_ENV_BACKENDS = ("local", "ray")
 # Vec envs with worker processes not closed yet; closed at exit, before multiprocessing joins their workers (atexit
 # runs its handlers last-registered first, and multiprocessing registered its own when SuperSuit imported it).
 _OPEN_WITH_WORKERS: weakref.WeakSet[CompassVecEnv] = weakref.WeakSet()
@@ -52,6 +60,24 @@ def _close_open_vec_envs() -> None:
 
 # Carries an automatic reset's infos inside the last step's infos from the copies up to CompassVecEnv.
 AUTO_RESET_INFO_KEY = "_compass_auto_reset_info"
+
+
+def checked_seed(seed: int | None) -> int:
+    """The base seed of the next reset: ``seed`` checked, or one drawn from numpy's global RNG when None."""
+    if seed is None:
+        seed = int(np.random.randint(0, 2**31 - 1))  # noqa: NPY002 - as SB3, so that its global seeding applies
+    # Checked here, not at reset (gymnasium's error there would not say which seed): int() would cut 2.7 to 2.
+    require("seed", seed, is_integer(seed) and seed >= 0, "None or an integer >= 0")
+    return int(seed)
+
+
+def one_options(options: list[dict] | dict | None) -> dict | None:
+    """The one options dict of every copy (SuperSuit passes one dict down); a list must repeat the same dict."""
+    if isinstance(options, list):
+        if any(opt != options[0] for opt in options):
+            raise ValueError("options must be the same for every index (SuperSuit passes one dict to all copies)")
+        options = options[0]
+    return options
 
 
 class _SeededMarkovVectorEnv(MarkovVectorEnv):
@@ -154,20 +180,12 @@ class CompassVecEnv(VecEnv):
     # ------------------------------------------------------------------------------------------ stepping
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Seed the next ``reset()``: env copy ``e`` gets ``seed + e``. Returns the seed of each index."""
-        if seed is None:
-            seed = int(np.random.randint(0, 2**31 - 1))  # noqa: NPY002 - as SB3, so that its global seeding applies
-        # Checked here, not at reset (gymnasium's error there would not say which seed): int() would cut 2.7 to 2.
-        require("seed", seed, is_integer(seed) and seed >= 0, "None or an integer >= 0")
-        self._next_seed = int(seed)
+        self._next_seed = checked_seed(seed)
         return [self._next_seed + i // self.agents_per_env for i in range(self.num_envs)]
 
     def set_options(self, options: list[dict] | dict | None = None) -> None:
         """Options for the next ``reset()``; the same for every copy (SuperSuit passes one options dict down)."""
-        if isinstance(options, list):
-            if any(opt != options[0] for opt in options):
-                raise ValueError("options must be the same for every index (SuperSuit passes one dict to all copies)")
-            options = options[0]
-        self._next_options = options
+        self._next_options = one_options(options)
 
     def reset(self) -> VecEnvObs:
         observations, infos = self.venv.reset(seed=self._next_seed, options=self._next_options)
@@ -239,18 +257,38 @@ def make_vec_env(
     seed: int | None = None,
     num_cpus: int = 0,
     env_fn: Callable[..., ParallelEnv] = persistent_monitoring_v0.parallel_env,
-) -> CompassVecEnv:
+    backend: str = "local",
+    ray_address: str | None = None,
+    num_workers: int = 1,
+) -> CompassVecEnv | RayVecEnv:
     """The per-agent SB3 vector env of ``n_envs`` copies of the monitoring env (``n_envs * M`` indices).
 
     :param n_envs: number of env copies
     :param env_kwargs: keywords of every copy's constructor (see ``persistent_monitoring_v0``)
     :param seed: seed of the first reset (copy ``e`` gets ``seed + e``); None draws one
-    :param num_cpus: worker processes; 0 steps all copies in this process
+    :param num_cpus: worker processes of the "local" backend; 0 steps all copies in this process
     :param env_fn: the ParallelEnv constructor
+    :param backend: "local" (a :class:`CompassVecEnv`: this process or ``num_cpus`` processes) or "ray" (a
+        :class:`compass_sb3.ray_vec_env.RayVecEnv`: the copies in ``num_workers`` Ray actors; docs/scaling.md)
+    :param ray_address: the Ray cluster to connect to (backend "ray"); None starts a local Ray on this machine
+    :param num_workers: Ray actors (backend "ray"), 1 to ``n_envs``; each steps a contiguous chunk of copies
     """
     require("n_envs", n_envs, is_integer(n_envs) and n_envs >= 1, "an integer >= 1")
+    require("backend", backend, backend in VEC_ENV_BACKENDS, f"one of {VEC_ENV_BACKENDS}")
     env_fns = [functools.partial(env_fn, **(env_kwargs or {})) for _ in range(n_envs)]
-    vec_env = CompassVecEnv(env_fns, num_cpus=num_cpus)
+    vec_env: CompassVecEnv | RayVecEnv
+    if backend == "ray":
+        require("num_cpus", num_cpus, num_cpus == 0, "0 with backend 'ray' (its processes are num_workers Ray actors)")
+        # Checked before the import, so that a bad count fails at once and without Ray.
+        require("num_workers", num_workers, is_integer(num_workers) and 1 <= num_workers <= n_envs,
+                f"an integer from 1 to n_envs ({n_envs})")  # fmt: skip
+        from compass_sb3.ray_vec_env import RayVecEnv
+
+        vec_env = RayVecEnv(env_fns, num_workers=num_workers, ray_address=ray_address)
+    else:
+        require("ray_address", ray_address, ray_address is None, "None with backend 'local'")
+        require("num_workers", num_workers, num_workers == 1, "1 with backend 'local' (its processes are num_cpus)")
+        vec_env = CompassVecEnv(env_fns, num_cpus=num_cpus)
     if seed is not None:
         vec_env.seed(seed)
     return vec_env

@@ -211,6 +211,39 @@ def test_bad_arguments_name_themselves(kwargs, match):
         CompassVecEnv([])
 
 
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(backend="dask"), r"backend must be one of \('local', 'ray'\), got 'dask'"),
+        (dict(backend="ray", num_workers=0), r"num_workers must be an integer from 1 to n_envs \(3\), got 0"),
+        (dict(backend="ray", num_workers=4), r"num_workers must be an integer from 1 to n_envs \(3\), got 4"),
+        (dict(backend="ray", num_workers=1.5), "num_workers must be an integer"),
+        (dict(backend="ray", num_cpus=2), "num_cpus must be 0 with backend 'ray'"),
+        (dict(ray_address="auto"), "ray_address must be None with backend 'local'"),
+        (dict(num_workers=2), "num_workers must be 1 with backend 'local'"),
+    ],
+)
+def test_bad_backend_arguments_name_themselves_before_ray_starts(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        make_vec_env(3, SMALL, **kwargs)
+
+
+def test_the_ray_backend_without_ray_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # what `import ray` meets where the package is not installed
+    with pytest.raises(ImportError, match=r'pip install -e "\.\[ray\]"'):
+        make_vec_env(2, SMALL, backend="ray")
+
+
+def test_importing_the_vec_env_modules_does_not_import_ray():
+    script = (
+        "import sys\n"
+        "import compass_sb3.vec_env, compass_sb3.ray_vec_env, compass_sb3.ray_cluster\n"
+        "assert 'ray' not in sys.modules, 'ray was imported'\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+
+
 def test_sb3_ppo_trains_with_a_seed_on_it(num_cpus):
     # On a 3-node graph every move is valid, so SB3's unmasked PPO can act in it.
     tiny = dict(n_nodes=3, k_neighbors=2, n_agents=2, n_targets=1, budget=3)

@@ -1,4 +1,5 @@
-"""A killed main process leaves no orphans: ``compass eval``'s workers, forkserver and resource tracker end with it."""
+"""A killed main process leaves no orphans: ``compass eval``'s workers, forkserver and resource tracker, and the env
+worker processes of ``make_vec_env(num_cpus=...)`` (``compass train --num-cpus``), end with it."""
 
 import os
 import signal
@@ -64,6 +65,7 @@ def test_sigkill_of_compass_eval_leaves_no_worker_behind(tmp_path):
                "--agents", "3", "--default-setting", "100", "3", "--runs", "200", "--workers", "2", "--no-progress",
                "--out", str(out)]  # fmt: skip
     main = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    helpers: set[int] = set()
     try:
         runs = out / "runs.csv"
         assert wait_for(lambda: runs.is_file() and len(runs.read_text().splitlines()) > 2, 120), "no run finished"
@@ -73,5 +75,30 @@ def test_sigkill_of_compass_eval_leaves_no_worker_behind(tmp_path):
         main.wait()
         assert wait_for(lambda: not alive(helpers), 10), f"still running after 10 s: {alive(helpers)}"
     finally:
-        for pid in alive(descendants(main.pid) | locals().get("helpers", set())):
+        for pid in alive(descendants(main.pid) | helpers):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_sigkill_of_a_script_with_env_worker_processes_leaves_no_worker_behind(tmp_path):
+    script = tmp_path / "workers.py"
+    script.write_text(
+        "import time\n"
+        "from compass_sb3 import make_vec_env\n"
+        "tiny = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=10)\n"
+        "env = make_vec_env(2, tiny, seed=0, num_cpus=2)\n"
+        "env.reset()\n"
+        "print('ready', flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    main = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, start_new_session=True)
+    helpers: set[int] = set()
+    try:
+        assert main.stdout.readline().strip() == "ready"
+        helpers = descendants(main.pid)
+        assert len(helpers) >= 2, helpers  # the two env workers
+        os.kill(main.pid, signal.SIGKILL)
+        main.wait()
+        assert wait_for(lambda: not alive(helpers), 10), f"still running after 10 s: {alive(helpers)}"
+    finally:
+        for pid in alive(descendants(main.pid) | helpers):
             os.kill(pid, signal.SIGKILL)

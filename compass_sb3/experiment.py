@@ -137,16 +137,30 @@ class Experiment:
 
         return env_fn
 
-    def make_vec_env(self, n_envs: int | None = None, seed: int | None = None, num_cpus: int = 0) -> VecEnv:
+    def make_vec_env(
+        self,
+        n_envs: int | None = None,
+        seed: int | None = None,
+        num_cpus: int = 0,
+        ray_workers: int | None = None,
+        ray_address: str | None = None,
+    ) -> VecEnv:
         """The per-agent vector env of the block: its env keywords, env and vec-env wrappers.
 
         :param n_envs: env copies (None: the block's ``n_envs``)
         :param seed: seed of the first reset, copy ``e`` gets ``seed + e`` (None: the experiment's seed)
         :param num_cpus: worker processes (0 or 1: all copies in this process)
+        :param ray_workers: step the copies in this many Ray actors instead (docs/scaling.md)
+        :param ray_address: the Ray cluster of ``ray_workers`` (None: a Ray started on this machine)
         """
         n_envs = self.n_envs if n_envs is None else n_envs
         seed = self.seed if seed is None else seed
-        vec_env: VecEnv = make_vec_env(n_envs, seed=seed, num_cpus=num_cpus, env_fn=self.env_fn())
+        vec_env: VecEnv
+        if ray_workers is None:
+            vec_env = make_vec_env(n_envs, seed=seed, num_cpus=num_cpus, env_fn=self.env_fn())
+        else:
+            vec_env = make_vec_env(n_envs, seed=seed, env_fn=self.env_fn(), backend="ray", num_workers=ray_workers,
+                                   ray_address=ray_address)  # fmt: skip
         for wrap in self.hyperparameters.vec_env_wrappers:
             vec_env = wrap(vec_env)
         return vec_env

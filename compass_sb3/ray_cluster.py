@@ -18,6 +18,8 @@ from types import ModuleType
 from typing import Any
 
 RAY_EXTRA_HINT = 'pip install -e ".[ray]"'
+# What ``--ray`` without an address stands for (compass train and compass eval): a Ray started on this machine.
+LOCAL_RAY = "local"
 # Largest object that a Ray started here returns inside the call's reply rather than through the object store (Ray's
 # default is 100 KiB): a step's observations (1.2 MB for 16 copies at K = 200) then skip the store, which halved the
 # CPU time that Ray adds per step (benchmarks/bench_ray_rollout.py, docs/scaling.md). A cluster started by

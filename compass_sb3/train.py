@@ -19,6 +19,7 @@ from compass_sb3.arguments import positive_int
 from compass_sb3.config_files import parse_override
 from compass_sb3.experiment import DEFAULT_CONFIG, Experiment
 from compass_sb3.process import keep_freed_memory, limit_blas_threads
+from compass_sb3.ray_cluster import LOCAL_RAY
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,6 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-f", "--log-folder", type=Path, default=Path("logs"), help="log folder")
     parser.add_argument("-i", "--trained-agent", type=Path, default=None, help="model .zip to continue training")
     parser.add_argument("--num-cpus", type=int, default=0, help="env worker processes (0 or 1: in this process)")
+    parser.add_argument("--ray", nargs="?", const=LOCAL_RAY, default=None, metavar="ADDRESS",
+                        help="step the env copies in Ray actors: on the cluster at ADDRESS, or without one on a Ray "
+                             "started here (docs/scaling.md)")  # fmt: skip
+    parser.add_argument("--ray-workers", type=positive_int, default=None, metavar="W",
+                        help="Ray actors with --ray (default: the block's ray_workers, else 1)")  # fmt: skip
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     parser.add_argument("--verbose", type=int, choices=(0, 1, 2), default=1, help="verbosity (0, 1, 2)")
     parser.add_argument("-optimize", "--optimize-hyperparameters", action="store_true",
@@ -71,7 +77,11 @@ def run(argv: list[str] | None = None) -> Path:
         log_folder=args.log_folder,
         trust_config=args.trust_config,
     )
+    if args.ray_workers is not None and args.ray is None:
+        raise ValueError("--ray-workers: give --ray [ADDRESS] too")
     if args.optimize_hyperparameters:
+        if args.ray is not None:
+            raise ValueError("--ray: -optimize runs its trials' env copies in this process (or --num-cpus)")
         from compass_sb3.tuning import optimize
 
         return optimize(
@@ -81,10 +91,15 @@ def run(argv: list[str] | None = None) -> Path:
         )  # fmt: skip
     from compass_sb3.training import train
 
+    ray_workers, ray_address = None, None
+    if args.ray is not None:
+        ray_workers = args.ray_workers or experiment.hyperparameters.ray_workers or 1
+        ray_address = None if args.ray == LOCAL_RAY else args.ray
     return train(
         experiment, tensorboard_log=args.tensorboard_log or None, eval_freq=args.eval_freq,
         eval_episodes=args.eval_episodes, save_freq=args.save_freq, trained_agent=args.trained_agent,
-        num_cpus=args.num_cpus, progress=args.progress, verbose=args.verbose,
+        num_cpus=args.num_cpus, ray_workers=ray_workers, ray_address=ray_address, progress=args.progress,
+        verbose=args.verbose,
     )  # fmt: skip
 
 

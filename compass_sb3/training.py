@@ -36,6 +36,8 @@ def train(
     save_freq: int = -1,
     trained_agent: Path | None = None,
     num_cpus: int = 0,
+    ray_workers: int | None = None,
+    ray_address: str | None = None,
     progress: bool = False,
     verbose: int = 1,
 ) -> Path:
@@ -52,6 +54,8 @@ def train(
     :param trained_agent: a model file to continue training (its architecture stays as trained; checked and loaded
         by :func:`compass_sb3.model_files.load_model`, which runs no pickled code of the file)
     :param num_cpus: env worker processes (0 or 1: in this process)
+    :param ray_workers: step the env copies in this many Ray actors (None: the block's ``ray_workers``, if any)
+    :param ray_address: their Ray cluster (None: the block's ``ray_address``, or a Ray started on this machine)
     :param progress: show a progress bar
     :param verbose: verbosity (0, 1, 2)
     """
@@ -59,7 +63,9 @@ def train(
     config = experiment.hyperparameters
     if trained_agent is not None and not Path(trained_agent).is_file():
         raise ValueError(f"-i: no such model file {trained_agent}")
-    vec_env = experiment.make_vec_env(num_cpus=num_cpus)
+    ray_workers = config.ray_workers if ray_workers is None else ray_workers
+    ray_address = config.ray_address if ray_address is None else ray_address
+    vec_env = experiment.make_vec_env(num_cpus=num_cpus, ray_workers=ray_workers, ray_address=ray_address)
     try:
         if trained_agent is not None:
             # As the zoo: the config's hyperparameters and the seed apply to the loaded model (without seed, SB3's
@@ -77,7 +83,8 @@ def train(
                          verbose=verbose, **config.algo_kwargs)  # fmt: skip
         save_path = experiment.next_run_folder()
         options = dict(tensorboard_log=tensorboard_log, eval_freq=eval_freq, eval_episodes=eval_episodes,
-                       save_freq=save_freq, trained_agent=trained_agent, num_cpus=num_cpus)  # fmt: skip
+                       save_freq=save_freq, trained_agent=trained_agent, num_cpus=num_cpus, ray_workers=ray_workers,
+                       ray_address=ray_address)  # fmt: skip
         experiment.write_record(save_path, {**options, "verbose": verbose})
         callbacks = make_callbacks(
             experiment, save_path, vec_env.num_envs, eval_freq, eval_episodes, save_freq, verbose

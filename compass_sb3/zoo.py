@@ -50,6 +50,9 @@ ZOO_KEYS = (
     "callback",
     "env_kwargs",
     "frame_stack",
+    # ours: step the env copies in Ray actors (docs/scaling.md), as compass train's --ray-workers and --ray
+    "ray_workers",
+    "ray_address",
 )
 # Algorithm keywords the command line sets itself (--seed, --verbose, -tb), refused in a block.
 COMMAND_LINE_KEYS = {"seed": "--seed", "verbose": "--verbose", "tensorboard_log": "-tb"}
@@ -95,6 +98,8 @@ class Hyperparameters:
     :param env_wrappers: callables applied to every ParallelEnv copy
     :param vec_env_wrappers: callables applied to the vector env
     :param callbacks: SB3 callbacks
+    :param ray_workers: Ray actors that step the env copies (None: in this process, or ``--num-cpus`` processes)
+    :param ray_address: the Ray cluster of ``ray_workers`` (None: a Ray started on this machine)
     :param raw: the block as written (with overrides), for ``config.yml``
     """
 
@@ -107,6 +112,8 @@ class Hyperparameters:
     env_wrappers: list[functools.partial] = field(default_factory=list)
     vec_env_wrappers: list[functools.partial] = field(default_factory=list)
     callbacks: list[Any] = field(default_factory=list)
+    ray_workers: int | None = None
+    ray_address: str | None = None
     raw: dict[str, Any] = field(default_factory=dict)
 
 
@@ -217,6 +224,11 @@ def parse_block(
         raise ConfigError(f"{where}: normalize is not supported (the observation holds indices and masks)")
     if block.get("frame_stack"):
         raise ConfigError(f"{where}: frame_stack is not supported (the observation already holds a history)")
+    ray_workers, ray_address = block.get("ray_workers"), block.get("ray_address")
+    if ray_workers is not None and not (is_integer(ray_workers) and 1 <= ray_workers <= n_envs):
+        raise ConfigError(f"{where}: ray_workers must be an integer from 1 to n_envs ({n_envs}), got {ray_workers!r}")
+    if ray_address is not None and (not isinstance(ray_address, str) or ray_workers is None):
+        raise ConfigError(f"{where}: ray_address must be a string, with ray_workers, got {ray_address!r}")
     env_kwargs = block.get("env_kwargs", {}) or {}
     if not isinstance(env_kwargs, dict):
         raise ConfigError(f"{where}: env_kwargs must be a mapping, got {env_kwargs!r}")
@@ -245,6 +257,8 @@ def parse_block(
         callbacks=[
             _built(factory, where) for factory in load_callables(block.get("callback"), where, "callback", trusted)
         ],
+        ray_workers=ray_workers,
+        ray_address=ray_address,
         raw=dict(block),
     )
 

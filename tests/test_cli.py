@@ -607,3 +607,41 @@ def test_demo_refuses_a_missing_model_before_training(tmp_path, capsys):
         demo.main(["--out", str(tmp_path / "demo"), "--model", str(tmp_path / "missing.zip")])
     assert error.value.code == 2 and "--model: no model file" in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()
+
+
+# ----------------------------------------------------------------------------------------- compass train on Ray
+def ray_processes() -> list[str]:
+    names = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                names.append((entry / "cmdline").read_bytes().decode(errors="replace"))
+            except OSError:
+                continue
+    return [name for name in names if "raylet" in name or "gcs_server" in name]
+
+
+def test_train_on_ray_workers_from_the_flags_and_from_the_block(tmp_path):
+    pytest.importorskip("ray")
+    before = len(ray_processes())
+    train_main(train_args(tmp_path, "--ray", "--ray-workers", "2", "--eval-freq", "-1", n=160))
+    model = CompassPPO.load(experiment(tmp_path) / f"{TINY}.zip")
+    assert model.num_timesteps == ROLLOUT
+    args = yaml.safe_load((experiment(tmp_path) / TINY / "args.yml").read_text())
+    assert (args["ray_workers"], args["ray_address"]) == (2, None)
+    block = yaml.safe_load(COMPASS_YML.read_text())[TINY] | {"ray_workers": 2}
+    (tmp_path / "ray.yml").write_text(yaml.safe_dump({TINY: block}))
+    train_main(train_args(tmp_path, "-conf", str(tmp_path / "ray.yml"), "--eval-freq", "-1", n=160))
+    args = yaml.safe_load((experiment(tmp_path, 2) / TINY / "args.yml").read_text())
+    assert args["ray_workers"] == 2
+    time.sleep(2)
+    assert len(ray_processes()) == before  # the Ray it started is shut down
+
+
+def test_ray_flags_are_checked(tmp_path):
+    message = system_exit_message(train_args(tmp_path, "--ray-workers", "2"))
+    assert message == "compass train: error: --ray-workers: give --ray [ADDRESS] too"
+    block = yaml.safe_load(COMPASS_YML.read_text())[TINY] | {"ray_workers": 9}
+    (tmp_path / "ray.yml").write_text(yaml.safe_dump({TINY: block}))
+    message = system_exit_message(train_args(tmp_path, "-conf", str(tmp_path / "ray.yml")))
+    assert message.endswith("ray_workers must be an integer from 1 to n_envs (4), got 9")

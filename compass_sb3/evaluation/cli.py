@@ -17,11 +17,10 @@ from compass_sb3.evaluation.plan import (
     EvaluationPlan,
 )
 from compass_sb3.evaluation.runs import ERRORS_FILE
+from compass_sb3.ray_cluster import LOCAL_RAY
 from compass_sb3.registration import PAPER_SETTING
 
 PROG = "compass eval"
-# ``--ray`` without an address: a Ray started on this machine.
-LOCAL_RAY = "local"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,4 +1,4 @@
-"""The ``compass`` command: ``compass train``, ``enjoy``, ``eval``, ``demo`` and ``export``."""
+"""The ``compass`` command: ``compass train``, ``enjoy``, ``eval``, ``demo``, ``export`` and ``fleet``."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ COMMANDS = {
     "eval": "compass_sb3.evaluation",
     "demo": "compass_sb3.demo",
     "export": "compass_sb3.export",
+    "fleet": "compass_sb3.fleet",
 }
 
 

@@ -38,6 +38,10 @@ instant at which some agent detects the target. With `detection_position="target
 authors' code) a detection is recorded as y = 1 at the target's position and a miss as y = 0 at the agent's node;
 with `"agent"` (the paper's literal wording) both are recorded at the agent's node. Rows older than
 `window_length_scales * time_length_scale` are forgotten. `CALIBRATED_REGIME` holds the authors' GP and sensing.
+`sensor_readings()` gives each agent's own samples of the last reset or step (a `SensorReading`: positions, times,
+detections and the detected targets' positions): what an on-board agent is fed (`compass_sb3.onboard`). The team's
+and each agent's belief record readings, and every observation is built from beliefs and positions, through
+`compass_sb3.envs.observation`, the code an on-board agent runs too.
 GP: Matérn nu = 1.5, length scales (`space_length_scale`, `space_length_scale`,
 `time_length_scale`), prior variance 1, jitter 1e-6.
 
@@ -114,7 +118,7 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from compass_sb3.envs.belief import GP_JITTER, TargetBeliefs
+from compass_sb3.envs.belief import TargetBeliefs
 from compass_sb3.envs.graph import (
     FEASIBILITY_TRIES,
     LAPLACIAN_ENCODING_DIM,
@@ -123,8 +127,18 @@ from compass_sb3.envs.graph import (
     max_degree,
     sample_knn_graph,
 )
-from compass_sb3.envs.history import PooledHistory, to_dtype
 from compass_sb3.envs.metrics import belief_metrics, metric_grid
+from compass_sb3.envs.observation import (
+    OBS_DTYPES,
+    ObservationSettings,
+    SensorReading,
+    agent_observation,
+    graph_neighbors,
+    merge_readings,
+    read_only,
+    record_reading,
+    static_node_graph,
+)
 from compass_sb3.envs.rendering import MAP_RESOLUTION, Scene, draw
 from compass_sb3.envs.targets import ARC_STEP, TargetRoutes
 from compass_sb3.validation import is_integer, is_real, require
@@ -137,8 +151,6 @@ PAPER_FINAL_REWARD_WEIGHTS = (1.5, 0.4, 0.1)
 # The window keeps rows younger than this many temporal length scales (ours; the authors' code keeps 1.993, where
 # the Matern nu=1.5 correlation falls to 1%: docs/design_notes.md).
 WINDOW_LENGTH_SCALES = 2.0
-# Shortest-path distances to the nearest agent are clipped here (about the side of the square).
-AGENT_DISTANCE_CLIP = 1.0
 DETECTION_POSITIONS = ("target", "agent")
 # When agents sense: at the step's end (ours), every fixed distance of own travel, or every fixed time (see Sensing).
 SAMPLINGS = ("step_end", "travel", "clock")
@@ -193,7 +205,6 @@ MAX_ROUTE_POINTS = 2**26
 # The node histories (views x K x H' x (4N + 1) entries, held about three times: history, pooled copy, frame):
 # 512 MiB each in float32 at the bound.
 MAX_NODE_HISTORY_ENTRIES = 2**27
-OBS_DTYPES = {"float16": np.float16, "float32": np.float32}
 # What reset and step return per agent: observations and infos.
 Observations = dict[str, dict[str, np.ndarray]]
 Infos = dict[str, dict[str, Any]]
@@ -210,12 +221,6 @@ def parallel_env(**kwargs: Any) -> PersistentMonitoringEnv:
 
 
 raw_env = parallel_env
-
-
-def _read_only(array: np.ndarray) -> np.ndarray:
-    """``array``, made read-only: observation arrays are shared between agents and with the env, never copied."""
-    array.flags.writeable = False
-    return array
 
 
 def _in_range(value: Any, low: float, high: float, low_open: bool = False) -> bool:
@@ -382,15 +387,14 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self.n_graph_features = 2 + LAPLACIAN_ENCODING_DIM + 1
         self.state_size = 4 * n_targets + 2 * n_agents + 1
         self._build_spaces()
-        self._belief = self._new_belief()
+        settings = self.observation_settings()
+        self._belief = settings.new_belief()
         # Unless measurements are shared, agent m observes its own belief and history; if they are, all the team's.
         own_beliefs = communication != "shared"
         n_views = n_agents if own_beliefs else 1
-        self._agent_beliefs = [self._new_belief() for _ in range(n_agents)] if own_beliefs else []
-        self._histories = [
-            PooledHistory(history, pool_stride, n_nodes, self.n_node_features, OBS_DTYPES[obs_dtype])
-            for _ in range(n_views)
-        ]
+        self._agent_beliefs = [settings.new_belief() for _ in range(n_agents)] if own_beliefs else []
+        self._node_features = [settings.new_node_features(n_nodes) for _ in range(n_views)]
+        self._readings: list[SensorReading] = []
         self._metric_grid = metric_grid()
         self._np_random: np.random.Generator | None = None
         self._figure: Figure | None = None
@@ -424,9 +428,22 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 f"n_nodes={k}, n_targets={n} and {views} node histories (views x n_nodes x history / pool_stride x "
                 f"(4 n_targets + 1) entries, at most {MAX_NODE_HISTORY_ENTRIES})")  # fmt: skip
 
-    def _new_belief(self) -> TargetBeliefs:
-        window = self.window_length_scales * self.time_length_scale
-        return TargetBeliefs(self.n_targets, self.space_length_scale, self.time_length_scale, window, GP_JITTER)
+    def observation_settings(self) -> ObservationSettings:
+        """The keywords that shape an agent's belief and observation: what an on-board agent needs besides the graph
+        (``compass_sb3.onboard``)."""
+        return ObservationSettings(
+            n_agents=self.n_agents,
+            n_targets=self.n_targets,
+            history=self.history,
+            pool_stride=self.pool_stride,
+            horizon=self.horizon,
+            space_length_scale=self.space_length_scale,
+            time_length_scale=self.time_length_scale,
+            window_length_scales=self.window_length_scales,
+            detection_position=self.detection_position,
+            communication=self.communication,
+            obs_dtype=self.obs_dtype,
+        )
 
     # ----------------------------------------------------------------------------------------------- spaces
     def _build_spaces(self) -> None:
@@ -475,19 +492,16 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         self._next_instant = 1
         self._metric_sums = dict.fromkeys(("avg_unc", "jsd", "rmse"), 0.0)
         self._metric_steps = 0
-        static = np.concatenate([self.graph.positions, self.graph.laplacian_encoding, np.zeros((self.n_nodes, 1))], 1)
-        self._static_node_graph = to_dtype(static, OBS_DTYPES[self.obs_dtype])
-        self._graph_neighbors = _read_only(self.graph.neighbors.astype(np.int16))
+        static = static_node_graph(self.graph, OBS_DTYPES[self.obs_dtype])
+        self._graph_neighbors = graph_neighbors(self.graph)
         for belief in (self._belief, *self._agent_beliefs):
             belief.reset()
             belief.set_query_points(self.graph.positions)
-        for history in self._histories:
-            history.reset()
+        for features in self._node_features:
+            features.reset(self.graph, static)
         self._record_observations()
         shared = self.communication == "shared"
-        self._update_features(
-            self._belief.predict_at_query_points([self.time, self.time + self.horizon]) if shared else None
-        )
+        self._update_features(self._node_prediction(self._belief) if shared else None)
         self._has_episode = True
         infos: Infos = {agent: {} for agent in self.agents}
         if self.track_metrics:
@@ -523,7 +537,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         # The team belief's prediction feeds the shared features and the node-averaged IG; skipped if neither needs it.
         team_prediction = None
         if self.communication == "shared" or self.info_gain_at == "nodes":
-            team_prediction = belief.predict_at_query_points([self.time, self.time + self.horizon])
+            team_prediction = self._node_prediction(belief)
         self._update_features(team_prediction)
 
         if self.info_gain_at == "targets":
@@ -601,9 +615,20 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     def current_metrics(self) -> dict[str, float]:
         """Avg Unc, JSD and RMSE of the belief now (40 x 40 grid), and the visits counted so far."""
         self._require_episode("current_metrics")
-        mean, var = self._belief.predict(self._metric_grid, self.time)
-        metrics = belief_metrics(self._metric_grid, self.routes.positions(self.time), mean, np.sqrt(var))
-        return {**metrics, **self._visit_metrics()}
+        return {**self.belief_metrics(self._belief), **self._visit_metrics()}
+
+    def belief_metrics(self, belief: TargetBeliefs) -> dict[str, float]:
+        """Avg Unc, JSD and RMSE (40 x 40 grid) of any belief against the true targets now: the team's
+        (:meth:`current_metrics`) or one an on-board agent holds (``compass_sb3.onboard``)."""
+        self._require_episode("belief_metrics")
+        mean, var = belief.predict(self._metric_grid, self.time)
+        return belief_metrics(self._metric_grid, self.routes.positions(self.time), mean, np.sqrt(var))
+
+    def sensor_readings(self) -> dict[str, SensorReading]:
+        """Each agent's sensing in the last ``reset`` or ``step``: what its own sensor gave it (the hook that feeds
+        an on-board agent, ``compass_sb3.onboard``; the team belief records all of them, merged)."""
+        self._require_episode("sensor_readings")
+        return dict(zip(self.possible_agents, self._readings, strict=True))
 
     def episode_metrics(self) -> dict[str, float]:
         """Grid metrics averaged over the steps they were computed at (all with ``track_metrics``), and visits."""
@@ -663,25 +688,33 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     ) -> None:
         """Sense from this step's samples (:meth:`_samples`); record the team's observations and each agent's own.
 
+        Each agent's samples become its :class:`SensorReading` (:meth:`sensor_readings`); the team belief records
+        them merged (``merge_readings``), each agent's own belief its own, by the code an on-board agent runs.
+
         :param origins: (M,) the nodes the agents left in this step (None at reset: sense at the start nodes)
         :param move_lengths: (M,) the lengths of their moves
         :param start_time: the time the step began
         """
         owner, xy, times = self._samples(origins, move_lengths, start_time)
         if len(times) == 0:  # no agent reached its next sample point in this step
+            self._readings = [SensorReading.empty(self.n_targets) for _ in range(self.n_agents)]
             return
         instants, at_instant = np.unique(times, return_inverse=True)
-        target_xy = np.stack([self.routes.positions(t) for t in instants])  # (I, N, 2)
-        sample_target_xy = target_xy[at_instant]  # (S, N, 2)
+        sample_target_xy = np.stack([self.routes.positions(t) for t in instants])[at_instant]  # (S, N, 2)
         detected = np.linalg.norm(xy[:, None] - sample_target_xy, axis=-1) <= self.sensing_radius  # (S, N)
         # A visit is an instant at which some sample detects the target (at most one per instant).
         seen_at = np.zeros((len(instants), self.n_targets), dtype=bool)
         np.logical_or.at(seen_at, at_instant, detected)
         self.visits += seen_at.sum(0)
-        self._belief.add(*self._observation_rows(xy, at_instant, instants, detected, target_xy))
-        for m, belief in enumerate(self._agent_beliefs):
+        fixes = np.where(detected[:, :, None], sample_target_xy, 0.0)  # a sensor fixes only what it detects
+        self._readings = []
+        for m in range(self.n_agents):
             own = owner == m
-            belief.add(*self._observation_rows(xy[own], at_instant[own], instants, detected[own], target_xy))
+            self._readings.append(SensorReading(xy[own], times[own], detected[own], fixes[own]))
+        team = merge_readings([(m, int(self.agent_nodes[m]), r) for m, r in enumerate(self._readings)])
+        record_reading(self._belief, team, self.detection_position)
+        for belief, reading in zip(self._agent_beliefs, self._readings, strict=False):
+            record_reading(belief, reading, self.detection_position)
 
     def _samples(
         self, origins: np.ndarray | None, move_lengths: np.ndarray | None, start_time: float
@@ -695,12 +728,12 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         - ``"clock"``: every agent senses at each instant ``k * sample_spacing`` of the step, where it is then: on
           its edge at the point ``(tau - start_time) / L`` of the way, or at its new node once it has arrived.
 
-        At reset every agent senses at its start node at t = 0. Samples are ordered by time, and at equal times by
-        node index (agents sharing a place make one row).
+        At reset every agent senses at its start node at t = 0. Each agent's samples are in time order (the team's
+        order is ``merge_readings``'s).
         """
         if origins is None or self.sampling == "step_end":
-            agents = np.argsort(self.agent_nodes, kind="stable")
-            return agents, self.graph.positions[self.agent_nodes[agents]], np.full(self.n_agents, self.time)
+            agents = np.arange(self.n_agents)
+            return agents, self.graph.positions[self.agent_nodes], np.full(self.n_agents, self.time)
         assert move_lengths is not None  # given with origins
         spacing = self.sample_spacing
         if self.sampling == "clock":
@@ -723,60 +756,11 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         end_xy = self.graph.positions[self.agent_nodes[owner]]
         fraction = along / move_lengths[owner]
         xy = start_xy + fraction[:, None] * (end_xy - start_xy)
-        order = np.lexsort((self.agent_nodes[owner], times))
-        return owner[order], xy[order], times[order]
+        return owner, xy, times
 
-    def _observation_rows(
-        self, xy: np.ndarray, at_instant: np.ndarray, instants: np.ndarray, detected: np.ndarray, target_xy: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """GP rows, values and membership (:meth:`TargetBeliefs.add`) of samples ordered by time.
-
-        At each instant: one miss row per distinct sample position (y = 0 for the targets it does not detect), then
-        one detection row per target detected (y = 1, at the target's position, or with ``detection_position="agent"``
-        every sample's row carries its detections).
-
-        :param xy: (S, 2) the samples' positions
-        :param at_instant: (S,) index of each sample's time in ``instants``
-        :param instants: (I,) the distinct sample times, increasing
-        :param detected: (S, N) which targets each sample detects
-        :param target_xy: (I, N, 2) the targets' true positions at each instant
-        """
-        blocks = []
-        for i in np.unique(at_instant):
-            idx = np.flatnonzero(at_instant == i)
-            if len(idx) > 1:  # samples at one place and time (agents sharing a node) make one row
-                _, first = np.unique(xy[idx], axis=0, return_index=True)
-                idx = idx[np.sort(first)]
-            blocks.append(self._instant_rows(xy[idx], detected[idx], target_xy[i], float(instants[i])))
-        if not blocks:
-            return np.empty((0, 3)), np.empty((self.n_targets, 0)), np.empty((self.n_targets, 0), dtype=bool)
-        rows, values, member = zip(*blocks, strict=True)
-        return np.concatenate(rows), np.concatenate(values, axis=1), np.concatenate(member, axis=1)
-
-    def _instant_rows(
-        self, node_xy: np.ndarray, node_detected: np.ndarray, target_xy: np.ndarray, time: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """GP rows, values and membership of observations from distinct positions at one instant.
-
-        :param node_xy: (n, 2) the observing positions
-        :param node_detected: (n, N) which targets each position detects
-        :param target_xy: (N, 2) the targets' true positions
-        :param time: the instant
-        """
-        n_nodes = len(node_xy)
-        stamps = np.full((n_nodes, 1), time)
-        if self.detection_position == "agent":
-            values = node_detected.T.astype(float)
-            return np.hstack([node_xy, stamps]), values, np.ones_like(values, dtype=bool)
-        seen = np.flatnonzero(node_detected.any(0))
-        hit_rows = np.hstack([target_xy[seen], np.full((len(seen), 1), time)])
-        rows = np.vstack([np.hstack([node_xy, stamps]), hit_rows])
-        member = np.zeros((self.n_targets, len(rows)), dtype=bool)
-        member[:, :n_nodes] = ~node_detected.T
-        member[seen, n_nodes + np.arange(len(seen))] = True
-        values = np.zeros(member.shape)
-        values[seen, n_nodes + np.arange(len(seen))] = 1.0
-        return rows, values, member
+    def _node_prediction(self, belief: TargetBeliefs) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance (N, 2 K) of ``belief`` at the nodes now and ``horizon`` later (time-major)."""
+        return belief.predict_at_query_points([self.time, self.time + self.horizon])
 
     def _update_features(self, team_prediction: tuple[np.ndarray, np.ndarray] | None) -> None:
         """Push this step's node features to the history and refresh the per-step observation parts.
@@ -789,20 +773,16 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             predictions = [team_prediction]
             observers = [self.agent_nodes]
         else:
-            times = [self.time, self.time + self.horizon]
-            predictions = [belief.predict_at_query_points(times) for belief in self._agent_beliefs]
+            predictions = [self._node_prediction(belief) for belief in self._agent_beliefs]
             if self.communication == "positions":
                 observers = [self.agent_nodes] * self.n_agents
             else:
                 observers = [self.agent_nodes[m : m + 1] for m in range(self.n_agents)]
-        self._views = []
-        for (view_mean, view_var), history, nodes in zip(predictions, self._histories, observers, strict=True):
-            history.push(self._node_frame(view_mean, view_var, nodes))
-            node_history, history_mask = history.pooled()
-            node_graph = self._static_node_graph.copy()
-            node_graph[:, -1] = np.minimum(self.graph.distances[nodes].min(0), AGENT_DISTANCE_CLIP)
-            self._views.append((_read_only(node_history), _read_only(history_mask), _read_only(node_graph)))
-        self._state = _read_only(
+        self._views = [
+            features.update(prediction, nodes)
+            for features, prediction, nodes in zip(self._node_features, predictions, observers, strict=True)
+        ]
+        self._state = read_only(
             np.concatenate(
                 [
                     self.routes.positions(self.time).ravel(),
@@ -813,32 +793,18 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
             ).astype(np.float32)
         )
 
-    def _node_frame(self, mean: np.ndarray, var: np.ndarray, present: np.ndarray) -> np.ndarray:
-        """(K, 4N + 1) one frame of node features: mean and std now and later, presence of the ``present`` nodes."""
-        k = self.n_nodes
-        std = np.sqrt(var)
-        presence = np.zeros(k)
-        presence[present] = 1.0
-        return np.concatenate([mean[:, :k].T, std[:, :k].T, mean[:, k:].T, std[:, k:].T, presence[:, None]], axis=1)
-
     def _observations(self) -> dict[str, dict[str, np.ndarray]]:
-        neighbors = self.graph.neighbors[self.agent_nodes]
-        masks = self.graph.neighbor_mask[self.agent_nodes].astype(np.int8)
-        observations = {}
-        for m, agent in enumerate(self.agents):
-            node_history, history_mask, node_graph = self._views[m if self._agent_beliefs else 0]
-            observations[agent] = {
-                "node_history": node_history,
-                "history_mask": history_mask,
-                "node_graph": node_graph,
-                "graph_neighbors": self._graph_neighbors,
-                "agent_id": _read_only(np.array([m], dtype=np.int64)),
-                "agent_node": _read_only(np.array([self.agent_nodes[m]], dtype=np.int64)),
-                "neighbors": _read_only(neighbors[m].astype(np.int64)),
-                "action_mask": _read_only(masks[m]),
-                "state": self._state,
-            }
-        return observations
+        return {
+            agent: agent_observation(
+                self.graph,
+                self._graph_neighbors,
+                m,
+                int(self.agent_nodes[m]),
+                self._views[m if self._agent_beliefs else 0],
+                self._state,
+            )
+            for m, agent in enumerate(self.agents)
+        }
 
     def scene(self) -> Scene:
         """What a picture of the current step shows (see ``compass_sb3.envs.rendering``)."""

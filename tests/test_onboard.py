@@ -1,0 +1,220 @@
+"""On-board agents beside the simulator: fed only their own position, their own sensing and their teammates'
+messages, their beliefs and observations equal the env's and their moves equal ``model.act``'s; with lost messages
+they go on, and their own beliefs are never more certain than the team's."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from compass_sb3 import CompassPPO, make_vec_env
+from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.envs.observation import SensorReading
+from compass_sb3.messages import MeasurementMessage
+from compass_sb3.model_files import load_model
+from compass_sb3.onboard import (
+    BELIEF_METRICS,
+    ModelPolicy,
+    OnboardAgent,
+    evaluate_message_loss,
+    message_dropped,
+    observation_settings,
+    play_onboard_episode,
+)
+
+SHIPPED = Path(__file__).parents[1] / "models" / "compass_k200_m3.zip"
+TINY = dict(n_nodes=30, k_neighbors=6, n_agents=3, n_targets=2, budget=12)
+TINY_NET = dict(d_model=16, n_heads=2)
+# STAMP*: one network per agent, no centralized critic (as the shipped stamp_star models)
+PER_AGENT = dict(share_parameters=False, centralized_critic=False)
+REGIMES = {"default": {}, "calibrated": persistent_monitoring_v0.CALIBRATED_REGIME}
+SHIPPED_STEPS = 4
+BELIEF_TOLERANCE = 1e-9
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    torch.set_num_threads(1)
+
+
+def fresh_model(env_kwargs, **policy_kwargs) -> CompassPPO:
+    env = make_vec_env(1, env_kwargs, seed=0)
+    return CompassPPO("CompassPolicy", env, n_steps=4, batch_size=12, seed=0,
+                      policy_kwargs={**TINY_NET, **policy_kwargs})  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    return fresh_model(TINY)
+
+
+@pytest.fixture(scope="module")
+def stamp_model():
+    return fresh_model({**TINY, "communication": "none"}, **PER_AGENT)
+
+
+@pytest.fixture(scope="module")
+def shipped_model():
+    return load_model(SHIPPED, device="cpu")
+
+
+def side_by_side(model, seed: int, **env_kwargs) -> dict[str, float]:
+    """An episode of the env played by on-board agents, fed only the env's hook (``sensor_readings``), each agent's
+    ``agent_node``, the clock and each other's encoded messages; at every step their beliefs, observations and
+    moves are checked against the env's and ``model.act``'s. Returns the largest belief difference and the steps."""
+    env = persistent_monitoring_v0.parallel_env(**env_kwargs)
+    observations, _ = env.reset(seed=seed)
+    settings = env.observation_settings()
+    agents = [OnboardAgent(env.graph, m, model, settings) for m in range(env.n_agents)]
+    names = env.possible_agents
+    worst, steps = 0.0, 0
+    while True:
+        readings = env.sensor_readings()
+        outbox = [agent.measure(env.steps, env.time, int(observations[name]["agent_node"][0]), readings[name]).encode()
+                  for agent, name in zip(agents, names, strict=True)]  # fmt: skip
+        inboxes = [[data for j, data in enumerate(outbox) if j != m] for m in range(env.n_agents)]
+        if env.agents:
+            waypoints = {name: agent.decide(inbox) for agent, name, inbox in zip(agents, names, inboxes, strict=True)}
+            expected = model.act(observations, deterministic=True)
+            assert {name: w.action for name, w in waypoints.items()} == expected, f"step {env.steps}"
+            for name, waypoint in waypoints.items():
+                node = env.graph.neighbors[observations[name]["agent_node"][0], waypoint.action]
+                assert waypoint.node == node and waypoint.xy == tuple(env.graph.positions[node])
+        else:
+            for agent, inbox in zip(agents, inboxes, strict=True):
+                agent.observe(inbox)
+        for m, (agent, name) in enumerate(zip(agents, names, strict=True)):
+            reference = env._belief if settings.communication == "shared" else env._agent_beliefs[m]
+            times = [env.time, env.time + env.horizon]
+            for ours, theirs in zip(agent.belief.predict_at_query_points(times),
+                                    reference.predict_at_query_points(times), strict=True):  # fmt: skip
+                worst = max(worst, float(np.abs(ours - theirs).max()))
+            for key, value in observations[name].items():
+                if key != "state":  # a robot has no centralized state
+                    assert agent.observation[key].dtype == value.dtype
+                    np.testing.assert_array_equal(agent.observation[key], value, err_msg=f"{key}, step {env.steps}")
+        if not env.agents:
+            break
+        observations, *_ = env.step({name: w.action for name, w in waypoints.items()})
+        steps += 1
+    assert worst <= BELIEF_TOLERANCE
+    return {"worst": worst, "steps": steps}
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+def test_fresh_model_agents_equal_the_env_for_whole_episodes(tiny_model, regime):
+    for seed in (0, 1):
+        result = side_by_side(tiny_model, seed, **TINY, **REGIMES[regime])
+        assert result["steps"] == TINY["budget"]
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        dict(communication="positions"),
+        dict(sampling="travel", sample_spacing=0.03, detection_position="agent", sensing_radius=0.3),
+        dict(n_agents=4, sensing_radius=0.3, obs_dtype="float32", sampling="clock", sample_spacing=0.02),
+    ],
+    ids=["positions", "travel-agent", "clock-float32"],
+)
+def test_other_settings_equal_the_env(extra):
+    kwargs = {**TINY, **extra}
+    side_by_side(fresh_model(kwargs), 2, **kwargs)
+
+
+def test_stamp_star_agents_use_only_their_own_measurements(stamp_model):
+    side_by_side(stamp_model, 0, **TINY, communication="none")
+    # and no message changes what such an agent believes or does
+    env = persistent_monitoring_v0.parallel_env(**TINY, communication="none")
+    observations, _ = env.reset(seed=4)
+    readings = env.sensor_readings()
+    settings = env.observation_settings()
+    alone, told = (OnboardAgent(env.graph, 0, stamp_model, settings) for _ in range(2))
+    for agent in (alone, told):
+        agent.measure(0, env.time, int(observations["agent_0"]["agent_node"][0]), readings["agent_0"])
+    others = [MeasurementMessage(m, 0, int(env.agent_nodes[m]), readings[f"agent_{m}"]) for m in (1, 2)]
+    assert alone.decide() == told.decide(others)
+    np.testing.assert_array_equal(alone.observation["node_history"], told.observation["node_history"])
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+def test_shipped_model_agents_equal_the_env(shipped_model, regime):
+    result = side_by_side(shipped_model, 0, n_nodes=200, budget=SHIPPED_STEPS, **REGIMES[regime])
+    assert result["steps"] == SHIPPED_STEPS
+
+
+def test_without_losses_each_agents_metrics_are_the_teams(tiny_model):
+    episode = play_onboard_episode(tiny_model, 3, 0.0, **TINY)
+    assert episode.dropped == 0 and episode.messages == 3 * 2 * (TINY["budget"] + 1)
+    assert len(episode.actions) == TINY["budget"]
+    for metrics in episode.agent_metrics:
+        for key in BELIEF_METRICS:
+            assert metrics[key] == pytest.approx(episode.episode_metrics[key], abs=1e-12)
+
+
+@pytest.mark.parametrize("drop", (0.1, 0.3))
+def test_with_lost_messages_agents_go_on_and_know_less_than_the_team(tiny_model, drop):
+    diverged = dropped = 0
+    for seed in (0, 1, 2):
+        episode = play_onboard_episode(tiny_model, seed, drop, **TINY)
+        assert len(episode.actions) == TINY["budget"]  # the agents went on to the end
+        assert episode.dropped < episode.messages
+        dropped += episode.dropped
+        # an agent's rows are a subset of the team's, so its GP is nowhere more certain: Avg Unc at least the team's
+        for metrics in episode.agent_metrics:
+            assert metrics["avg_unc"] >= episode.episode_metrics["avg_unc"] - 1e-12
+            diverged += metrics["avg_unc"] > episode.episode_metrics["avg_unc"] + 1e-9
+    assert dropped > 0 and diverged > 0
+
+
+def test_loss_evaluation_rows(tiny_model):
+    rows = evaluate_message_loss(tiny_model, seeds=(0, 1), drops=(0.0, 0.3), **TINY)
+    assert [(row["drop"], row["seed"]) for row in rows] == [(0.0, 0), (0.0, 1), (0.3, 0), (0.3, 1)]
+    for row in rows[:2]:
+        assert row["dropped"] == 0 and row["agent_avg_unc"] == pytest.approx(row["avg_unc"], abs=1e-12)
+    assert all(0 < row["dropped"] < 1 and row["agent_avg_unc"] >= row["avg_unc"] - 1e-12 for row in rows[2:])
+
+
+def test_message_losses_are_seeded_independent_draws():
+    draws = np.array([[message_dropped(7, r, s, step, 0.3) for step in range(400)] for r in range(3) for s in range(3)])
+    assert abs(draws.mean() - 0.3) < 0.03
+    again = np.array([[message_dropped(7, r, s, step, 0.3) for step in range(400)] for r in range(3) for s in range(3)])
+    np.testing.assert_array_equal(draws, again)
+    assert not (draws[0] == draws[1]).all()  # another sender, other draws
+    assert not any(message_dropped(7, 0, 1, step, 0.0) for step in range(100))
+    assert all(message_dropped(7, 0, 1, step, 1.0) for step in range(100))
+
+
+def test_bad_inputs_are_refused(tiny_model):
+    env = persistent_monitoring_v0.parallel_env(**TINY)
+    observations, _ = env.reset(seed=0)
+    settings = env.observation_settings()
+    with pytest.raises(ValueError, match="agent_index"):
+        OnboardAgent(env.graph, 3, tiny_model, settings)
+    agent = OnboardAgent(env.graph, 0, tiny_model, settings)
+    with pytest.raises(RuntimeError, match="after measure"):
+        agent.decide()
+    reading = env.sensor_readings()["agent_0"]
+    with pytest.raises(ValueError, match="step must be 0"):
+        agent.measure(1, 0.0, 0, reading)
+    with pytest.raises(ValueError, match="node"):
+        agent.measure(0, 0.0, TINY["n_nodes"], reading)
+    with pytest.raises(ValueError, match="targets"):
+        agent.measure(0, 0.0, 0, SensorReading.empty(TINY["n_targets"] + 1))
+    agent.measure(0, 0.0, int(env.agent_nodes[0]), reading)
+    with pytest.raises(ValueError, match="targets"):
+        agent.decide([MeasurementMessage(1, 0, 0, SensorReading.empty(5))])
+    with pytest.raises(ValueError, match="malformed measurement message"):
+        agent.decide([b"\x01\x02"])
+    with pytest.raises(ValueError, match="drop"):
+        play_onboard_episode(tiny_model, 0, 1.5, **TINY)
+    with pytest.raises(ValueError, match="n_targets"):
+        observation_settings(30, 3, n_targets=0)
+
+
+def test_a_model_policy_acts_for_one_agent(tiny_model):
+    env = persistent_monitoring_v0.parallel_env(**TINY)
+    observations, _ = env.reset(seed=0)
+    policy = ModelPolicy(tiny_model)
+    assert {name: policy(obs) for name, obs in observations.items()} == tiny_model.act(observations)

@@ -34,7 +34,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from compass_sb3.process import limit_blas_threads
 from compass_sb3.ray_cluster import connect, import_ray, release
 from compass_sb3.validation import is_integer, is_real, require
-from compass_sb3.vec_env import CompassVecEnv, ParallelEnvFactory, checked_seed, one_options
+from compass_sb3.vec_env import CompassVecEnv, NextResetSettings, ParallelEnvFactory
 
 # Seconds a remote call may take before its actor counts as lost: far above a step or reset of the paper's setting
 # (16 copies at K = 200 step in tens of milliseconds), so that only a hung or unreachable actor reaches it.
@@ -144,7 +144,7 @@ class _ChunkWorker:
         self.vec_env.close()
 
 
-class RayVecEnv(VecEnv):
+class RayVecEnv(NextResetSettings, VecEnv):
     """Per-agent SB3 vector env over env copies built by ``env_fns``, stepped in Ray actors (see the module docstring).
 
     :param env_fns: one constructor per env copy, each returning a PettingZoo ParallelEnv with a fixed agent set and
@@ -213,15 +213,6 @@ class RayVecEnv(VecEnv):
         return self._ray.get([actor.process_id.remote() for actor in self.actors], timeout=self.timeout)
 
     # ------------------------------------------------------------------------------------------ stepping
-    def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        """Seed the next ``reset()``: env copy ``e`` gets ``seed + e``. Returns the seed of each index."""
-        self._next_seed = checked_seed(seed)
-        return [self._next_seed + i // self.agents_per_env for i in range(self.num_envs)]
-
-    def set_options(self, options: list[dict] | dict | None = None) -> None:
-        """Options for the next ``reset()``; the same for every copy (as in :class:`CompassVecEnv`)."""
-        self._next_options = one_options(options)
-
     def reset(self) -> VecEnvObs:
         seed, options = self._next_seed, self._next_options
         refs = [

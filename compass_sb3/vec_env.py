@@ -80,6 +80,28 @@ def one_options(options: list[dict] | dict | None) -> dict | None:
     return options
 
 
+class NextResetSettings:
+    """``seed`` and ``set_options`` of both per-agent vec envs: kept for the next ``reset()`` (SB3's protocol).
+
+    The class using it sets ``agents_per_env`` (M) and ``num_envs``, and starts ``_next_seed`` and ``_next_options``
+    at None.
+    """
+
+    agents_per_env: int
+    num_envs: int
+    _next_seed: int | None
+    _next_options: dict | None
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed the next ``reset()``: env copy ``e`` gets ``seed + e``. Returns the seed of each index."""
+        self._next_seed = checked_seed(seed)
+        return [self._next_seed + i // self.agents_per_env for i in range(self.num_envs)]
+
+    def set_options(self, options: list[dict] | dict | None = None) -> None:
+        """Options for the next ``reset()``; the same for every copy (SuperSuit passes one options dict down)."""
+        self._next_options = one_options(options)
+
+
 class _SeededMarkovVectorEnv(MarkovVectorEnv):
     """SuperSuit's agents-to-vector wrapper of one env copy, seeded with ``base seed + copy index``.
 
@@ -138,7 +160,7 @@ class _ChunkFactory:
         return ConcatVecEnv(self.copy_factories)
 
 
-class CompassVecEnv(VecEnv):
+class CompassVecEnv(NextResetSettings, VecEnv):
     """Per-agent SB3 vector env over env copies built by ``env_fns`` (see the module docstring).
 
     :param env_fns: one constructor per env copy, each returning a PettingZoo ParallelEnv with a fixed agent set
@@ -178,15 +200,6 @@ class CompassVecEnv(VecEnv):
         super().__init__(self.n_env_copies * self.agents_per_env, observation_space, action_space)
 
     # ------------------------------------------------------------------------------------------ stepping
-    def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        """Seed the next ``reset()``: env copy ``e`` gets ``seed + e``. Returns the seed of each index."""
-        self._next_seed = checked_seed(seed)
-        return [self._next_seed + i // self.agents_per_env for i in range(self.num_envs)]
-
-    def set_options(self, options: list[dict] | dict | None = None) -> None:
-        """Options for the next ``reset()``; the same for every copy (SuperSuit passes one options dict down)."""
-        self._next_options = one_options(options)
-
     def reset(self) -> VecEnvObs:
         observations, infos = self.venv.reset(seed=self._next_seed, options=self._next_options)
         self._next_seed = None

@@ -367,6 +367,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
 def test_compass_train_keeps_freed_memory_unless_a_malloc_variable_is_set(tmp_path):
     clean_env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
@@ -621,6 +622,7 @@ def ray_processes() -> list[str]:
     return [name for name in names if "raylet" in name or "gcs_server" in name]
 
 
+@pytest.mark.xdist_group("ray")  # with the other Ray tests under pytest-xdist: it counts Ray processes
 def test_train_on_ray_workers_from_the_flags_and_from_the_block(tmp_path):
     pytest.importorskip("ray")
     before = len(ray_processes())

@@ -7,6 +7,8 @@ import io
 import pytest
 
 pytest.importorskip("ray")
+# Ray tests share one worker under pytest-xdist: they start and count Ray processes.
+pytestmark = pytest.mark.xdist_group("ray")
 
 from compass_sb3 import CompassPPO, make_vec_env  # noqa: E402
 from compass_sb3.evaluation import main as eval_main  # noqa: E402

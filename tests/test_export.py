@@ -110,16 +110,41 @@ def assert_matches_torch(runner: ort.InferenceSession, model: CompassPPO, observ
             assert logits[0, ~valid].max() < logits[0, valid].min()
 
 
+class Exports:
+    """Fresh models of each switch set and the ONNX file of each (the per-agent one: agent 1's network), each built
+    on first use (an export takes tens of seconds: the default run exports only what its tests read)."""
+
+    SWITCH_SETS = {"default": {}, "switches": SWITCHES, "per_agent": PER_AGENT}
+
+    def __init__(self, folder):
+        self.folder = folder
+        self.built: dict[str, tuple] = {}
+
+    def __getitem__(self, name):
+        if name not in self.built:
+            model = fresh_model(**self.SWITCH_SETS[name])
+            agent_id = EXPORTED_AGENT if name == "per_agent" else None
+            self.built[name] = model, export_actor(model, self.folder / f"{name}.onnx", agent_id=agent_id)
+        return self.built[name]
+
+
+class Part:
+    """The models (0) or the files (1) of :class:`Exports`, indexed by switch set."""
+
+    def __init__(self, exports, index):
+        self.exports, self.index = exports, index
+
+    def __getitem__(self, name):
+        return self.exports[name][self.index]
+
+    def items(self):
+        return [(name, self[name]) for name in Exports.SWITCH_SETS]
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """Fresh models of each switch set and the ONNX file of each (the per-agent one: agent 1's network)."""
-    folder = tmp_path_factory.mktemp("export")
-    models = {"default": fresh_model(), "switches": fresh_model(**SWITCHES), "per_agent": fresh_model(**PER_AGENT)}
-    files = {}
-    for name, model in models.items():
-        agent_id = EXPORTED_AGENT if name == "per_agent" else None
-        files[name] = export_actor(model, folder / f"{name}.onnx", agent_id=agent_id)
-    return models, files
+    exports = Exports(tmp_path_factory.mktemp("export"))
+    return Part(exports, 0), Part(exports, 1)
 
 
 @pytest.fixture(scope="module")
@@ -152,6 +177,7 @@ def test_shipped_model_equals_torch_at_every_graph_size(shipped, communication):
             assert_matches_torch(runner, model, observations)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("communication", COMMUNICATIONS)
 def test_switches_equal_torch(exported, communication):
     models, files = exported
@@ -160,6 +186,7 @@ def test_switches_equal_torch(exported, communication):
         assert_matches_torch(runner, models["switches"], observations)
 
 
+@pytest.mark.slow
 def test_per_agent_file_holds_its_agents_network(exported):
     models, files = exported
     runner = session(files["per_agent"])
@@ -190,9 +217,10 @@ def test_batch_axis_runs_a_team_at_once(exported):
         np.testing.assert_allclose(logits[row], single[0], rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_inputs_are_the_observation_keys_the_actor_reads(exported, shipped):
     models, files = exported
-    models, files = {**models, "shipped": shipped[0]}, {**files, "shipped": shipped[1]}
+    models, files = {**dict(models.items()), "shipped": shipped[0]}, {**dict(files.items()), "shipped": shipped[1]}
     base = ("node_history", "history_mask", "node_graph", "agent_node", "neighbors", "action_mask")
     with_neighbours = (*base[:3], "graph_neighbors", *base[3:])
     expected = {

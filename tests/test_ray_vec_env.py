@@ -26,6 +26,9 @@ from compass_sb3.ray_cluster import RayExecutor
 from compass_sb3.ray_vec_env import RESTART_INFO_KEY, RayVecEnv, pack_rows, unpack_rows
 from compass_sb3.registration import ENV_IDS
 
+# Ray tests share one worker under pytest-xdist: they start and count Ray processes.
+pytestmark = pytest.mark.xdist_group("ray")
+
 ray = pytest.importorskip("ray")
 
 SMALL = dict(n_nodes=30, k_neighbors=6, n_agents=2, n_targets=2, budget=4)
@@ -202,6 +205,7 @@ def env_that_hangs_at_step(hang_at, **kwargs):
     return env
 
 
+@pytest.mark.slow
 def test_an_actor_that_stops_answering_is_replaced_after_the_timeout():
     env_fns = [functools.partial(persistent_monitoring_v0.parallel_env, **SMALL)] * 2
     env_fns += [functools.partial(env_that_hangs_at_step, 2, **SMALL)]

@@ -166,7 +166,7 @@ def spawned_pool() -> concurrent.futures.Executor:
 
 @pytest.mark.parametrize(
     "make_executor",
-    [lambda: concurrent.futures.ThreadPoolExecutor(1), spawned_pool],
+    [lambda: concurrent.futures.ThreadPoolExecutor(1), pytest.param(spawned_pool, marks=pytest.mark.slow)],
     ids=["one-thread", "two-spawned-processes"],
 )
 def test_an_executor_given_plays_the_same_runs_as_the_default_pool(make_executor, reference, models, tmp_path):

@@ -100,6 +100,7 @@ def test_fleet_metrics_equal_the_in_process_episode(policy_files):
     assert result.episode_metrics == {key: expected[key] for key in result.episode_metrics}
 
 
+@pytest.mark.slow
 def test_command_with_lost_messages_prints_the_in_process_metrics(policy_files):
     _, _, onnx_path = policy_files
     command = [sys.executable, "-m", "compass_sb3.fleet", "--model", str(onnx_path), "--seed", "1", "--drop", "0.3",

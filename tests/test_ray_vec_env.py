@@ -148,7 +148,9 @@ def kill_the_process(vec_env, worker):
     os.kill(vec_env.process_ids()[worker], signal.SIGKILL)
 
 
-@pytest.mark.parametrize("kill", [kill_with_ray, kill_the_process], ids=["ray.kill", "SIGKILL"])
+@pytest.mark.parametrize(
+    "kill", [kill_with_ray, pytest.param(kill_the_process, marks=pytest.mark.slow)], ids=["ray.kill", "SIGKILL"]
+)
 def test_a_dead_actor_is_restarted_and_its_copies_end_their_episode_by_truncation(kill):
     ray_env = make_vec_env(4, SMALL, seed=2, backend="ray", num_workers=2)  # chunks: copies 0-1 and 2-3
     local_env = make_vec_env(4, SMALL, seed=2)
@@ -221,6 +223,7 @@ def test_an_actor_that_stops_answering_is_replaced_after_the_timeout():
     vec_env.close()
 
 
+@pytest.mark.slow
 def test_an_actor_dead_at_reset_is_restarted_with_its_seed():
     ray_env = make_vec_env(2, SMALL, seed=3, backend="ray", num_workers=2)
     local_env = make_vec_env(2, SMALL, seed=3)

@@ -1,6 +1,7 @@
 """A killed main process leaves no orphans: ``compass eval``'s workers, forkserver and resource tracker, and the env
 worker processes of ``make_vec_env(num_cpus=...)`` (``compass train --num-cpus``), end with it."""
 
+import functools
 import os
 import signal
 import subprocess
@@ -59,24 +60,31 @@ def wait_for(condition, timeout: float) -> bool:
     return condition()
 
 
-def test_sigkill_of_compass_eval_leaves_no_worker_behind(tmp_path):
-    out = tmp_path / "out"
-    command = [sys.executable, "-m", "compass_sb3.evaluation", "--methods", "random", "auction", "--nodes", "100",
-               "--agents", "3", "--default-setting", "100", "3", "--runs", "200", "--workers", "2", "--no-progress",
-               "--out", str(out)]  # fmt: skip
-    main = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+def assert_sigkill_leaves_no_orphan(main: subprocess.Popen, ready, least_helpers: int) -> None:
+    """Once ``ready()`` holds, SIGKILL ``main``; its descendants must end within 10 s (any left are killed after)."""
     helpers: set[int] = set()
     try:
-        runs = out / "runs.csv"
-        assert wait_for(lambda: runs.is_file() and len(runs.read_text().splitlines()) > 2, 120), "no run finished"
+        assert ready(), "the main process never got ready"
         helpers = descendants(main.pid)
-        assert len(helpers) >= 3, helpers  # two workers and the forkserver, at least
+        assert len(helpers) >= least_helpers, helpers
         os.kill(main.pid, signal.SIGKILL)
         main.wait()
         assert wait_for(lambda: not alive(helpers), 10), f"still running after 10 s: {alive(helpers)}"
     finally:
         for pid in alive(descendants(main.pid) | helpers):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_sigkill_of_compass_eval_leaves_no_worker_behind(tmp_path):
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "compass_sb3.evaluation", "--methods", "random", "auction", "--nodes", "100",
+               "--agents", "3", "--default-setting", "100", "3", "--runs", "200", "--workers", "2", "--no-progress",
+               "--out", str(out)]  # fmt: skip
+    main = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    runs = out / "runs.csv"
+    # ready once runs have finished (the workers are busy); two workers and the forkserver, at least
+    ready = functools.partial(wait_for, lambda: runs.is_file() and len(runs.read_text().splitlines()) > 2, 120)
+    assert_sigkill_leaves_no_orphan(main, ready, 3)
 
 
 def test_sigkill_of_a_script_with_env_worker_processes_leaves_no_worker_behind(tmp_path):
@@ -91,14 +99,4 @@ def test_sigkill_of_a_script_with_env_worker_processes_leaves_no_worker_behind(t
         "time.sleep(600)\n"
     )
     main = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, start_new_session=True)
-    helpers: set[int] = set()
-    try:
-        assert main.stdout.readline().strip() == "ready"
-        helpers = descendants(main.pid)
-        assert len(helpers) >= 2, helpers  # the two env workers
-        os.kill(main.pid, signal.SIGKILL)
-        main.wait()
-        assert wait_for(lambda: not alive(helpers), 10), f"still running after 10 s: {alive(helpers)}"
-    finally:
-        for pid in alive(descendants(main.pid) | helpers):
-            os.kill(pid, signal.SIGKILL)
+    assert_sigkill_leaves_no_orphan(main, lambda: main.stdout.readline().strip() == "ready", 2)  # two env workers

@@ -3,7 +3,6 @@
 ::
 
     from compass_sb3.experiment import Experiment
-from compass_sb3.model_files import load_model
     from compass_sb3.training import train
 
     folder = train(Experiment.from_config("zoo_configs/compass.yml", "PersistentMonitoringTiny-v0", seed=0),

@@ -29,7 +29,8 @@ from compass_sb3.config_files import ConfigError, parse_override
 from compass_sb3.episode import ModelTeamPolicy, play_episode
 from compass_sb3.experiment import run_folders
 from compass_sb3.files import atomic_path, write_text_atomic
-from compass_sb3.model_files import load_model, model_sha256
+from compass_sb3.manifest import file_sha256
+from compass_sb3.model_files import load_model
 from compass_sb3.registration import env_constructor
 from compass_sb3.zoo import algorithm
 
@@ -129,7 +130,7 @@ def enjoy(
     env_fn = env_constructor(env_id, **env_kwargs)
     algorithm(algo)
     model = load_model(model_path)
-    print(f"model {model_path} sha256 {model_sha256(model_path)}")
+    print(f"model {model_path} sha256 {file_sha256(model_path)}")
     policy = ModelTeamPolicy(model, deterministic=deterministic)
     output = output_folder or model_path.parent / "videos"
     results = []

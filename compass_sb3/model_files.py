@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from compass_sb3.manifest import MODELS_DIR, file_sha256, read_manifest, verify
+from compass_sb3.manifest import MODELS_DIR, read_manifest, verify
 
 SERIALIZED = ":serialized:"
 # SB3's episode-statistics window when a file does not say (``stats_window_size``).
@@ -206,8 +206,3 @@ REBUILT_ENTRIES: dict[str, Callable[[dict[str, Any], dict[str, Any]], Any]] = {
     "clip_range": _schedule,
     "clip_range_vf": _schedule,
 }
-
-
-def model_sha256(path: str | Path) -> str:
-    """SHA-256 of a model file (what ``compass eval`` and ``enjoy`` print for each model they load)."""
-    return file_sha256(Path(path))

@@ -13,8 +13,8 @@ import torch
 
 from compass_sb3 import CompassPPO
 from compass_sb3.envs import persistent_monitoring_v0
-from compass_sb3.manifest import MODELS_DIR, shipped_model
-from compass_sb3.model_files import load_model, model_sha256, rebuilt_entries
+from compass_sb3.manifest import MODELS_DIR, file_sha256, shipped_model
+from compass_sb3.model_files import load_model, rebuilt_entries
 
 SHIPPED = shipped_model("compass")
 
@@ -141,7 +141,7 @@ def test_files_that_are_no_models_get_one_line(tmp_path, content, match):
         load_model(tmp_path / "missing.zip")
 
 
-def test_model_sha256_is_the_manifests():
+def test_the_printed_sha256_is_the_manifests():
     entry = json.loads((MODELS_DIR / "manifest.json").read_text())[0]
-    assert model_sha256(MODELS_DIR / entry["file"]) == entry["sha256"]
-    assert np.all([len(model_sha256(SHIPPED)) == 64])
+    assert file_sha256(MODELS_DIR / entry["file"]) == entry["sha256"]
+    assert np.all([len(file_sha256(SHIPPED)) == 64])

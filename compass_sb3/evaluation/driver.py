@@ -29,7 +29,6 @@ from compass_sb3.evaluation.runs import (
 )
 from compass_sb3.evaluation.tables import comparison, table1, table2
 from compass_sb3.files import write_text_atomic
-from compass_sb3.model_files import check_shipped, model_sha256, rebuilt_entries
 
 REPORT_FILES = ("table1.md", "table2.md", "comparison.md", "fig3_uncertainty.png", "fig1_episode.png")
 
@@ -100,14 +99,12 @@ def prepare_evaluation(plan: EvaluationPlan) -> list[str]:
     :param plan: the evaluation
     :return: the methods that run
     """
-    methods = check_models(plan)
-    for method, path in sorted(plan.model_files().items()):
-        # refused here, in one line, before any run: a file that would run pickled code, or a tampered shipped one
-        check_shipped(Path(path))
-        rebuilt_entries(Path(path))
-        print(f"{method}: {path} sha256 {model_sha256(path)}")
+    methods = check_models(plan)  # loads each model file: model_files.load_model refuses unsafe or tampered ones
     plan.out.mkdir(parents=True, exist_ok=True)
-    check_folder_record(plan.out, plan.env_kwargs, plan.seed, plan.model_files(), plan.distinct_destinations)
+    models = plan.model_files()
+    digests = check_folder_record(plan.out, plan.env_kwargs, plan.seed, models, plan.distinct_destinations)
+    for method, digest in digests.items():
+        print(f"{method}: {models[method]} sha256 {digest}")
     return methods
 
 

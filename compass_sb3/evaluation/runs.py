@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import csv
-import hashlib
 import json
 import multiprocessing
 import os
@@ -23,6 +22,7 @@ from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
 from compass_sb3.evaluation.methods import is_method_name
 from compass_sb3.evaluation.play import KEY_COLUMNS, RESULT_COLUMNS, RunSpec, evaluate_run, spec_fields
 from compass_sb3.files import write_text_atomic
+from compass_sb3.manifest import file_sha256
 from compass_sb3.process import init_worker
 
 RUNS_FILE = "runs.csv"
@@ -151,22 +151,13 @@ def run_all(
     return failures
 
 
-def model_digest(path: str | Path) -> str:
-    """SHA-256 of a model file: what identifies the model whose runs a folder holds."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def check_folder_record(
     out: Path,
     env_kwargs: Mapping[str, Any],
     seed: int,
     models: Mapping[str, str],
     distinct_destinations: bool = False,
-) -> None:
+) -> dict[str, str]:
     """Keep ``evaluation.json``: what the folder's runs depend on besides their keys in ``runs.csv``.
 
     A resumed evaluation skips every run whose method, setting and run index are in ``runs.csv``, so the runs must
@@ -179,6 +170,7 @@ def check_folder_record(
     :param seed: ``--seed``
     :param models: model file of each learned method
     :param distinct_destinations: ``--distinct-destinations``
+    :return: the SHA-256 of each model file, by method
     """
     env_kwargs = dict(env_kwargs)
     path = out / FOLDER_RECORD
@@ -195,8 +187,11 @@ def check_folder_record(
         )
     if record["seed"] != seed:
         raise ValueError(f"{out} holds runs from --seed {record['seed']}, not {seed}; use another --out")
-    for method, model_path in sorted(models.items()):
-        digest = model_digest(model_path)
+    digests = {method: file_sha256(Path(model_path)) for method, model_path in sorted(models.items())}
+    for method, digest in digests.items():
         if record["models"].setdefault(method, digest) != digest:
-            raise ValueError(f"{out} holds {method} runs of another model file than {model_path}; use another --out")
+            raise ValueError(
+                f"{out} holds {method} runs of another model file than {models[method]}; use another --out"
+            )
     write_text_atomic(path, json.dumps(record, sort_keys=True, indent=2) + "\n")
+    return digests

@@ -1,7 +1,8 @@
 """Wall-clock cost of ``persistent_monitoring_v0`` steps, against per-step scikit-learn GP refits.
 
 For each graph size K (default 100, 200, 400; M = 3 agents, N = 8 targets, training mode ``track_metrics=False``)
-and each regime (today's defaults, and ``CALIBRATED_REGIME``: the authors' GP and sensing, docs/calibration.md) this
+and each regime (the defaults: the authors' GP and sensing, calibrated in docs/calibration.md; and
+``SHORT_MEMORY_REGIME``, the defaults before them: temporal length scale 0.4, one sample per step end) this
 runs full episodes with random valid actions (sampled from each agent's ``action_mask``, outside the timed regions)
 and reports
 
@@ -20,8 +21,8 @@ load affects both regimes alike. At the last step of every episode (outside the 
 predictions are compared with the env's belief, and the largest differences are printed. Every process is held to
 one BLAS/OpenMP thread.
 
-With ``--against REV`` it also times, in the same process, the env with the belief of git revision ``REV``
-(``envs/belief.py`` as committed there, loaded into a module of its own) beside today's, stepped alternately with the
+With ``--against REV`` it also times, in the same process, the env of git revision ``REV`` (``envs/`` as committed
+there, loaded as a package of its own, given today's env's keywords) beside today's, stepped alternately with the
 same seeds and actions, in each regime; their predictions at every episode's end are compared.
 
 Run from the repository root::
@@ -40,8 +41,14 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_variable] = "1"
 
 import argparse  # noqa: E402
+import atexit  # noqa: E402
+import importlib  # noqa: E402
+import inspect  # noqa: E402
 import platform  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 import types  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
@@ -58,7 +65,7 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 
 from compass_sb3.envs import persistent_monitoring_v0  # noqa: E402
 from compass_sb3.envs.belief import GP_JITTER  # noqa: E402
-from compass_sb3.envs.persistent_monitoring_v0 import CALIBRATED_REGIME, PersistentMonitoringEnv  # noqa: E402
+from compass_sb3.envs.persistent_monitoring_v0 import SHORT_MEMORY_REGIME, PersistentMonitoringEnv  # noqa: E402
 from compass_sb3.registration import PAPER_SETTING  # noqa: E402
 
 DEFAULT_NODES = (100, 200, 400)
@@ -66,7 +73,7 @@ N_AGENTS, N_TARGETS = PAPER_SETTING["n_agents"], PAPER_SETTING["n_targets"]
 # 20 episodes of 30 steps give 600 timed steps and 20 resets per K and regime (the reference's refits dominate the
 # run's time).
 DEFAULT_EPISODES = 20
-REGIMES: dict[str, dict[str, Any]] = {"default": {}, "calibrated": CALIBRATED_REGIME}
+REGIMES: dict[str, dict[str, Any]] = {"short_memory": SHORT_MEMORY_REGIME, "default": {}}
 LAST_STEPS = 5
 DEFAULT_SEED = 0
 # Untimed episodes per K before measuring (imports, allocator and cache warm-up).
@@ -76,7 +83,7 @@ WARMUP_SEED_OFFSET = 1_000_000
 MATERN_NU = 1.5
 NS_PER_MS = 1e6
 REPOSITORY = Path(__file__).resolve().parent.parent
-BELIEF_PATH = "envs/belief.py"
+ENVS_PATH = "envs"
 
 
 class SklearnRefitReference:
@@ -264,25 +271,28 @@ def benchmark(n_nodes: int, regimes: list[str], episodes: int, seed: int, with_r
     return [timings[regime] for regime in regimes]
 
 
-def belief_class_at(revision: str) -> type:
-    """``TargetBeliefs`` as ``envs/belief.py`` defines it at git ``revision``, loaded into a module of its own."""
-    source = subprocess.run(["git", "show", f"{revision}:{BELIEF_PATH}"], cwd=REPOSITORY, check=True,
-                            capture_output=True, text=True).stdout  # fmt: skip
-    module = types.ModuleType(f"belief_at_{revision}")
-    exec(compile(source, f"{revision}:{BELIEF_PATH}", "exec"), module.__dict__)  # noqa: S102 (our own history)
-    return module.TargetBeliefs
+def env_module_at(revision: str) -> types.ModuleType:
+    """``persistent_monitoring_v0`` as git ``revision`` defines it, with that revision's ``envs/`` modules: a package
+    of its own in a temporary folder (its imports of ``compass_sb3.envs`` renamed to it), beside today's."""
+    package = "envs_at_" + "".join(c if c.isalnum() else "_" for c in revision)
+    folder = Path(tempfile.mkdtemp())
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    (folder / package).mkdir()
+    names = subprocess.run(["git", "ls-tree", "--name-only", f"{revision}:{ENVS_PATH}"], cwd=REPOSITORY, check=True,
+                           capture_output=True, text=True).stdout.split()  # fmt: skip
+    for name in (n for n in names if n.endswith(".py")):
+        source = subprocess.run(["git", "show", f"{revision}:{ENVS_PATH}/{name}"], cwd=REPOSITORY, check=True,
+                                capture_output=True, text=True).stdout  # fmt: skip
+        (folder / package / name).write_text(source.replace("compass_sb3.envs", package))
+    sys.path.insert(0, str(folder))
+    return importlib.import_module(f"{package}.persistent_monitoring_v0")
 
 
-def with_belief(env: PersistentMonitoringEnv, belief_class: type) -> PersistentMonitoringEnv:
-    """``env`` with its team and per-agent beliefs replaced by ``belief_class`` instances of the same keywords."""
-
-    def replace(belief: Any) -> Any:
-        return belief_class(belief.n_targets, belief.space_length_scale, belief.time_length_scale, belief.window,
-                            belief.jitter)  # fmt: skip
-
-    env._belief = replace(env._belief)
-    env._agent_beliefs = [replace(belief) for belief in env._agent_beliefs]
-    return env
+def earlier_env(env: PersistentMonitoringEnv, module: types.ModuleType) -> Any:
+    """The env of an earlier revision's ``module``, given ``env``'s keywords (those it knows; its own defaults may
+    differ from today's)."""
+    known = inspect.signature(module.PersistentMonitoringEnv).parameters
+    return module.parallel_env(**{key: value for key, value in env._ezpickle_kwargs.items() if key in known})
 
 
 def timed_step(env: PersistentMonitoringEnv, actions: dict[str, int]) -> tuple[Any, int]:
@@ -293,10 +303,11 @@ def timed_step(env: PersistentMonitoringEnv, actions: dict[str, int]) -> tuple[A
 
 
 def benchmark_versions(
-    n_nodes: int, regime: str, episodes: int, seed: int, revision: str, earlier_class: type
+    n_nodes: int, regime: str, episodes: int, seed: int, revision: str, earlier_module: types.ModuleType
 ) -> VersionTimings:
-    """Today's belief against ``revision``'s: two envs in lockstep, stepped alternately, first one then the other."""
-    env, earlier = make_env(n_nodes, regime), with_belief(make_env(n_nodes, regime), earlier_class)
+    """Today's env against ``revision``'s: two envs in lockstep, stepped alternately, first one then the other."""
+    env = make_env(n_nodes, regime)
+    earlier = earlier_env(env, earlier_module)
     rng = np.random.default_rng([seed, n_nodes])
     timings = VersionTimings(n_nodes, regime, revision)
     for episode in range(-WARMUP_EPISODES, episodes):
@@ -330,13 +341,13 @@ def benchmark_versions(
 
 
 def version_lines(results: list[VersionTimings]) -> list[str]:
-    """Today's belief against the earlier revision's: medians over whole episodes and over the last five steps."""
+    """Today's env against the earlier revision's: medians over whole episodes and over the last five steps."""
     lines = []
     for r in results:
         median, earlier = np.median(r.step_ns) / NS_PER_MS, np.median(r.earlier_step_ns) / NS_PER_MS
         last, earlier_last = np.median(r.last_steps_ns) / NS_PER_MS, np.median(r.earlier_last_steps_ns) / NS_PER_MS
         lines.append(
-            f"  K={r.n_nodes}, {r.regime}: median step {median:.3f} ms (belief of {r.revision}: {earlier:.3f} ms, "
+            f"  K={r.n_nodes}, {r.regime}: median step {median:.3f} ms (env of {r.revision}: {earlier:.3f} ms, "
             f"{earlier / median:.2f}x), last five {last:.3f} ms ({earlier_last:.3f} ms, {earlier_last / last:.2f}x), "
             f"predictions differ by at most {r.max_diff:.1e} ({len(r.step_ns)} steps)"
         )
@@ -380,11 +391,11 @@ def ratio_lines(results: list[Timings]) -> list[str]:
             f"{r.speedup():.1f}x ({len(r.step_ns)} steps, {len(r.reset_ns)} resets)"
         )
     by_key = {(r.n_nodes, r.regime): r for r in results}
-    lines.append("Calibrated regime against the default regime's median step, same run:")
+    lines.append("Default (calibrated) regime against the short-memory regime's median step, same run:")
     for n_nodes in sorted({r.n_nodes for r in results}):
-        default, calibrated = by_key.get((n_nodes, "default")), by_key.get((n_nodes, "calibrated"))
-        if default and calibrated:
-            base = default.median_step_ms()
+        short_memory, calibrated = by_key.get((n_nodes, "short_memory")), by_key.get((n_nodes, "default"))
+        if short_memory and calibrated:
+            base = short_memory.median_step_ms()
             lines.append(
                 f"  K={n_nodes}: median {calibrated.median_step_ms():.3f} / {base:.3f} = "
                 f"{calibrated.median_step_ms() / base:.2f}x, last five {calibrated.median_last_steps_ms():.3f} / "
@@ -405,7 +416,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="timed episodes per K and regime")
     parser.add_argument("--regimes", nargs="+", choices=list(REGIMES), default=list(REGIMES), help="regimes timed")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="first episode seed; actions derive from it")
-    parser.add_argument("--against", metavar="REV", help="also time the belief of this git revision beside today's")
+    parser.add_argument("--against", metavar="REV", help="also time the env of this git revision beside today's")
     parser.add_argument("--skip-reference", action="store_true", help="do not run the scikit-learn refit reference")
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -425,14 +436,14 @@ def main(argv: list[str] | None = None) -> None:
             for n in args.nodes
             for timing in benchmark(n, args.regimes, args.episodes, args.seed, not args.skip_reference)
         ]
-        earlier_class = belief_class_at(args.against) if args.against else None
-        versions = [benchmark_versions(n, regime, args.episodes, args.seed, args.against, earlier_class)
-                    for n in args.nodes for regime in args.regimes] if earlier_class else []  # fmt: skip
+        earlier_module = env_module_at(args.against) if args.against else None
+        versions = [benchmark_versions(n, regime, args.episodes, args.seed, args.against, earlier_module)
+                    for n in args.nodes for regime in args.regimes] if earlier_module else []  # fmt: skip
     print(markdown_table(results))
     print()
     print("\n".join(ratio_lines(results)))
     if versions:
-        print(f"Today's belief against the belief of {args.against} (same process, stepped alternately):")
+        print(f"Today's env against the env of {args.against} (same process, stepped alternately):")
         print("\n".join(version_lines(versions)))
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (1 min), {os.getloadavg()[1]:.2f} (5 min)")
 

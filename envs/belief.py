@@ -17,12 +17,16 @@ follows from ``P`` by one exact correction: a quadratic form in ``|D_j| + |H_j|`
 of one small block gathered from a matrix that all targets share (see ``_Solver``). A prediction at Q points then
 costs one ``n_U x n_U`` by ``n_U x Q`` product for all targets, not one per target.
 
-The kernel between the rows and the query points at a time is kept until the next prediction at the query points:
-the env predicts at the step's time before and after the step's rows are added, and the second prediction computes
-the kernel of the new rows only (the exponential is the costliest part of a prediction).
+The kernel between the rows and the query points at a time is kept until the next prediction at the query points, so
+that a second prediction at an equal time computes the kernel of the rows added since only (the exponential is the
+costliest part of a prediction). The posterior before the last append (:meth:`TargetBeliefs.predict_without_newest`,
+the env's variance before a step's observations) follows from the prediction after it: the weights ``P k`` of the
+shared rows before it are those after it, corrected by the appended rows (``n_U x b x Q``, not ``n_U^2 x Q``).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -53,6 +57,20 @@ def _matern32_in_place(scaled_sq_dist: np.ndarray, decay: np.ndarray | None = No
     r += 1.0
     r *= decay
     return r
+
+
+def _sq_dist_xy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, m) squared distances between the points ``a`` (n, >= 2) and ``b`` (m, >= 2) in their first two columns.
+
+    ``dx^2 + dy^2`` in two outer differences: a sum over the last axis of a (n, m, 2) temporary costs several times
+    more (and gives the same bits).
+    """
+    sq = np.subtract.outer(a[:, 0], b[:, 0])
+    sq *= sq
+    dy = np.subtract.outer(a[:, 1], b[:, 1])
+    dy *= dy
+    sq += dy
+    return sq
 
 
 class TargetBeliefs:
@@ -92,7 +110,7 @@ class TargetBeliefs:
         self._query_kernels.clear()
 
     def _sq_dist_to_query(self, rows: np.ndarray) -> np.ndarray:
-        return ((rows[:, None, :2] - self.query_points[None, :, :]) ** 2).sum(-1)
+        return _sq_dist_xy(rows, self.query_points)
 
     def reset(self) -> None:
         """Forget every observation."""
@@ -110,6 +128,12 @@ class TargetBeliefs:
         # The last prediction at the query points, per time: (number of its first row since the reset, its kernel
         # block (rows, Q)); the rows are still the table's while they have not been forgotten.
         self._query_kernels: dict[float, tuple[int, np.ndarray]] = {}
+        # Changes of the table (appends, forgetting, refits): what the kept weights and the last append refer to.
+        self._changes = 0
+        # The shared rows' weights P k_U (n_U, Q) of the last prediction at the query points, per time, and the table
+        # change they belong to.
+        self._kept_weights: tuple[int, dict[float, np.ndarray]] = (-1, {})
+        self._last_append: _Append | None = None
 
     @property
     def n_rows(self) -> int:
@@ -118,9 +142,8 @@ class TargetBeliefs:
 
     def scaled_sq_dist(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Squared scaled distances between ``(x, y, t)`` rows ``a`` (n, 3) and ``b`` (m, 3)."""
-        d_space = a[:, None, :2] - b[None, :, :2]
-        d_time = a[:, None, 2] - b[None, :, 2]
-        return (d_space**2).sum(-1) / self.space_length_scale**2 + d_time**2 / self.time_length_scale**2
+        d_time = np.subtract.outer(a[:, 2], b[:, 2])
+        return _sq_dist_xy(a, b) / self.space_length_scale**2 + d_time**2 / self.time_length_scale**2
 
     def kernel(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Matérn kernel matrix between rows ``a`` (n, 3) and ``b`` (m, 3), without jitter."""
@@ -140,12 +163,14 @@ class TargetBeliefs:
             return
         shared = 2 * member.sum(0) >= self.n_targets
         new = rows[shared]
+        precision = self.shared_precision
+        p_cross = np.zeros((len(precision), len(new)))  # P K_UB (old shared rows by new ones)
+        before = _Append(self.n_rows, len(rows), precision, p_cross, self._solver)
         if len(new) and not self.shared.any():
             self.shared_precision = np.linalg.inv(self._jittered_kernel(new))
         elif len(new):
-            precision = self.shared_precision
             cross = self.kernel(self.rows[self.shared], new)
-            p_cross = precision @ cross
+            p_cross = before.p_cross = precision @ cross
             schur_inv = np.linalg.inv(self._jittered_kernel(new) - cross.T @ p_cross)
             top_right = -p_cross @ schur_inv
             self.shared_precision = np.block([[precision - top_right @ p_cross.T, top_right],
@@ -156,6 +181,8 @@ class TargetBeliefs:
         self.shared = np.concatenate([self.shared, shared])
         self._row_query_sq_dist = np.concatenate([self._row_query_sq_dist, self._sq_dist_to_query(rows)])
         self._after_update()
+        before.change = self._changes
+        self._last_append = before
 
     def forget_before(self, t_min: float) -> None:
         """Drop the rows observed before ``t_min`` (the oldest rows of the table)."""
@@ -181,12 +208,17 @@ class TargetBeliefs:
         if self._updates % REFRESH_INTERVAL == 0:
             self.refit()
         self.shared_precision = 0.5 * (self.shared_precision + self.shared_precision.T)
-        self._solver = None
+        self._changed()
 
     def refit(self) -> None:
         """Recompute the shared inverse from scratch (the reference that the incremental updates must match)."""
         self.shared_precision = np.linalg.inv(self._jittered_kernel(self.rows[self.shared]))
+        self._changed()
+
+    def _changed(self) -> None:
+        self._changes += 1
         self._solver = None
+        self._last_append = None
 
     def cross_covariance(self, row_sq_dist_space: np.ndarray, times: ArrayLike) -> np.ndarray:
         """Kernel between the rows and query points given their spatial squared distances.
@@ -226,14 +258,65 @@ class TargetBeliefs:
 
         :return: mean (N, Q) and variance (N, Q)
         """
+        return self._current_solver().predict(cross, None, self._scratch)
+
+    def _current_solver(self) -> _Solver | _DenseSolver:
         if self._solver is None:
-            small = self.n_targets * self.n_rows**2 <= DENSE_SOLVER_MAX_ENTRIES
-            self._solver = _DenseSolver(self) if small else _Solver(self)
-        return self._solver.predict(cross, self._scratch)
+            self._solver = self._solver_of_leading(self.n_rows, self.shared_precision)
+        return self._solver
+
+    def _solver_of_leading(self, n_rows: int, precision: np.ndarray) -> _Solver | _DenseSolver:
+        """The solver of the table's first ``n_rows`` rows, with ``precision`` the inverse of their shared rows."""
+        if self.n_targets * n_rows**2 <= DENSE_SOLVER_MAX_ENTRIES:
+            return _DenseSolver(self, n_rows)
+        return _Solver(self, n_rows, precision)
 
     def predict_at_query_points(self, times: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at the query points for each time in ``times``: (N, T * Q), time-major."""
-        return self.predict_from_cross(self._query_kernel(times))
+        times = np.atleast_1d(np.asarray(times, dtype=float))
+        cross = self._query_kernel(times)
+        solver = self._current_solver()
+        weights = solver.weights(cross)
+        n_query = len(self.query_points)
+        kept = {} if weights is None else {t: weights[:, i * n_query : (i + 1) * n_query]
+                                           for i, t in enumerate(times.tolist())}  # fmt: skip
+        self._kept_weights = (self._changes, kept)
+        return solver.predict(cross, weights, self._scratch)
+
+    def predict_without_newest(self, n_rows: int, times: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict_at_query_points` of the table without its newest ``n_rows`` rows: the posterior before
+        they were added (the env's variance before a step's observations).
+
+        Right after the :meth:`add` of those rows and a prediction at ``times`` this is cheap: the solver of the
+        table before the append is kept, and the weights of its shared rows U follow from those after it (``u'``,
+        over U and the appended shared rows B): ``P k_U = u'_U + P K_UB u'_B``, ``n_U x b x Q`` instead of
+        ``n_U^2 x Q``. Otherwise the leading rows' inverse is formed from scratch.
+        """
+        if not 0 <= n_rows <= self.n_rows:
+            raise ValueError(f"n_rows must be in [0, {self.n_rows}] (the table's rows), got {n_rows}")
+        if n_rows == 0:
+            return self.predict_at_query_points(times)
+        times = np.atleast_1d(np.asarray(times, dtype=float))
+        n_old = self.n_rows - n_rows
+        cross = self._query_kernel(times)[:n_old]
+        last = self._last_append
+        if last is None or last.change != self._changes or last.n_added != n_rows:
+            precision = np.linalg.inv(self._jittered_kernel(self.rows[:n_old][self.shared[:n_old]]))
+            solver = self._solver_of_leading(n_old, precision)
+            return solver.predict(cross, None, self._scratch)
+        if last.solver is None:
+            last.solver = self._solver_of_leading(n_old, last.precision)
+        solver = last.solver
+        change, kept = self._kept_weights
+        if isinstance(solver, _DenseSolver) or change != self._changes or not all(t in kept for t in times.tolist()):
+            return solver.predict(cross, None, self._scratch)
+        n_query, n_shared = len(self.query_points), len(last.precision)
+        weights = np.empty((n_shared, len(times) * n_query))
+        for i, t in enumerate(times.tolist()):
+            after, columns = kept[t], slice(i * n_query, (i + 1) * n_query)
+            np.matmul(last.p_cross, after[n_shared:], out=weights[:, columns])
+            weights[:, columns] += after[:n_shared]
+        return solver.predict(cross, weights, self._scratch)
 
     def predict(self, xy: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of every target at points ``xy`` (Q, 2) at time ``t``."""
@@ -241,7 +324,7 @@ class TargetBeliefs:
 
     def _sq_dist_to_points(self, xy: np.ndarray) -> np.ndarray:
         """(n, Q) squared spatial distances between the rows and points ``xy`` (Q, 2)."""
-        return ((self.rows[:, None, :2] - np.asarray(xy, dtype=float)[None, :, :]) ** 2).sum(-1)
+        return _sq_dist_xy(self.rows, np.asarray(xy, dtype=float))
 
     def variance_of_each_at(self, xy: np.ndarray, t: float) -> np.ndarray:
         """(N,) the posterior variance of target ``j`` at its own point ``xy[j]`` (xy: (N, 2)) at time ``t``."""
@@ -263,13 +346,16 @@ class _Solver:
     the same form with the observed values in place of one ``k``: ``c^T k_U - (B^-1 x(y))^T x``, ``c = P y_U``.
 
     :param beliefs: the table
+    :param n_rows: the solver covers the table's first ``n_rows`` rows
+    :param precision: the inverse jittered kernel matrix of their shared rows
     """
 
-    def __init__(self, beliefs: TargetBeliefs) -> None:
-        member, rows, precision, values = beliefs.member, beliefs.rows, beliefs.shared_precision, beliefs.values
+    def __init__(self, beliefs: TargetBeliefs, n_rows: int, precision: np.ndarray) -> None:
+        member, rows, values = beliefs.member[:, :n_rows], beliefs.rows[:n_rows], beliefs.values[:, :n_rows]
+        is_shared = beliefs.shared[:n_rows]
         self.precision = precision
-        self.shared = np.flatnonzero(beliefs.shared)
-        self.extra = np.flatnonzero(~beliefs.shared & member.any(0))  # rows outside U that some target owns
+        self.shared = np.flatnonzero(is_shared)
+        self.extra = np.flatnonzero(~is_shared & member.any(0))  # rows outside U that some target owns
         self.active = np.asarray(member.any(1))
         shared_member = member[:, self.shared]
         self.dropped = np.flatnonzero(~shared_member.all(0))  # positions in U that some target does not own
@@ -293,13 +379,19 @@ class _Solver:
         own_x_values = np.take_along_axis(x_values, self.index, axis=1)
         self.fold_values = (self.fold @ own_x_values[:, :, None])[:, :, 0]  # (N, w): B^-1 x(y)
 
-    def predict(self, cross: np.ndarray, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
+    def weights(self, cross: np.ndarray) -> np.ndarray:
+        """(n_U, Q) ``u = P k_U``: the shared rows' weights at the query points whose kernel with the rows is
+        ``cross`` (n, Q)."""
+        return self.precision @ cross[self.shared]
+
+    def predict(self, cross: np.ndarray, u: np.ndarray | None, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q).
 
-        :param scratch: where the two n_U x Q intermediates are written
+        :param u: their :meth:`weights` if already known (else formed here)
+        :param scratch: where the n_U x Q kernel of the shared rows is written
         """
+        u = self.weights(cross) if u is None else u
         k_u = np.take(cross, self.shared, axis=0, out=scratch.get("k_u", (len(self.shared), cross.shape[1])))
-        u = np.matmul(self.precision, k_u, out=scratch.get("u", k_u.shape))
         mean = self.coefficients @ k_u
         var = np.repeat(1.0 - np.einsum("uq,uq->q", k_u, u)[None], len(self.active), axis=0)
         if self.index.shape[1]:
@@ -319,22 +411,27 @@ class _DenseSolver:
     after the inverse), so that all targets share one (N n, n) by (n, Q) product per prediction.
 
     :param beliefs: the table
+    :param n_rows: the solver covers the table's first ``n_rows`` rows
     """
 
-    def __init__(self, beliefs: TargetBeliefs) -> None:
-        member = beliefs.member
+    def __init__(self, beliefs: TargetBeliefs, n_rows: int) -> None:
+        member = beliefs.member[:, :n_rows]
         own = member[:, :, None] & member[:, None, :]
-        blocks = np.where(own, beliefs._jittered_kernel(beliefs.rows), 0.0)
-        diagonal = np.arange(beliefs.n_rows)
+        blocks = np.where(own, beliefs._jittered_kernel(beliefs.rows[:n_rows]), 0.0)
+        diagonal = np.arange(n_rows)
         blocks[:, diagonal, diagonal] += ~member
         self.precision = np.linalg.inv(blocks) * own  # (N, n, n)
-        self.coefficients = (self.precision @ beliefs.values[:, :, None])[:, :, 0]  # (N, n): K_j^-1 y_j
+        self.coefficients = (self.precision @ beliefs.values[:, :n_rows, None])[:, :, 0]  # (N, n): K_j^-1 y_j
         self.active = np.asarray(member.any(1))
 
-    def predict(self, cross: np.ndarray, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
+    def weights(self, cross: np.ndarray) -> None:
+        """None: the dense path has no shared weights (the interface of ``_Solver.weights``)."""
+        return None
+
+    def predict(self, cross: np.ndarray, u: np.ndarray | None, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q).
 
-        :param scratch: unused (the interface of ``_Solver.predict``)
+        :param u: unused, and ``scratch`` too (the interface of ``_Solver.predict``)
         """
         n_targets, n_rows = self.precision.shape[:2]
         weighted = (self.precision.reshape(n_targets * n_rows, n_rows) @ cross).reshape(n_targets, n_rows, len(cross.T))
@@ -342,6 +439,26 @@ class _DenseSolver:
         mean = self.coefficients @ cross
         var[~self.active] = 1.0
         return mean, np.clip(var, 0.0, 1.0, out=var)
+
+
+@dataclass
+class _Append:
+    """The table before the last :meth:`TargetBeliefs.add`, for :meth:`TargetBeliefs.predict_without_newest`.
+
+    :param n_rows: its rows (the table's first ``n_rows``)
+    :param n_added: the rows the append added
+    :param precision: its shared rows' inverse jittered kernel matrix P
+    :param p_cross: (n_U, b) ``P K_UB``, B the appended shared rows
+    :param solver: its solver, if one was built (else built when needed)
+    :param change: the table's change count right after the append (the append is the last change while equal)
+    """
+
+    n_rows: int
+    n_added: int
+    precision: np.ndarray
+    p_cross: np.ndarray
+    solver: _Solver | _DenseSolver | None
+    change: int = -1
 
 
 def _padded(owned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -31,13 +31,15 @@ earlier wait at their new node until it ends. Targets move, and the observations
 end of the step. There is no "stay" action (the paper's action set is the neighbour set).
 
 ## Sensing and belief
-An agent detects a target within `sensing_radius` of where it senses: at its node at the end of each step
-(`sampling="step_end"`, default), every `sample_spacing` of its own travel (`"travel"`), or every `sample_spacing` time
-units wherever it is, moving or waiting (`"clock"`); each sample is stamped with its own time, and a visit is an
-instant at which some agent detects the target. With `detection_position="target"` (default, as the
+An agent detects a target within `sensing_radius` of where it senses: every `sample_spacing` time units wherever it
+is, moving or waiting (`sampling="clock"`, default, as the authors' code), every `sample_spacing` of its own travel
+(`"travel"`), or at its node at the end of each step (`"step_end"`); each sample is stamped with its own time, and a
+visit is an instant at which some agent detects the target. With `detection_position="target"` (default, as the
 authors' code) a detection is recorded as y = 1 at the target's position and a miss as y = 0 at the agent's node;
 with `"agent"` (the paper's literal wording) both are recorded at the agent's node. Rows older than
-`window_length_scales * time_length_scale` are forgotten. `CALIBRATED_REGIME` holds the authors' GP and sensing.
+`window_length_scales * time_length_scale` are forgotten. The defaults are the authors' GP and sensing, calibrated
+against the paper's Table I (docs/calibration.md); `parallel_env(**SHORT_MEMORY_REGIME)` gives our earlier regime
+(temporal length scale 0.4, one sample per step end), in which a belief forgets within a few steps.
 `sensor_readings()` gives each agent's own samples of the last reset or step (a `SensorReading`: positions, times,
 detections and the detected targets' positions): what an on-board agent is fed (`compass_sb3.onboard`). The team's
 and each agent's belief record readings, and every observation is built from beliefs and positions, through
@@ -148,23 +150,23 @@ if TYPE_CHECKING:
 
 # The paper's reward weights at the end of its curriculum (rho = 1): alpha_info, alpha_cov, alpha_path.
 PAPER_FINAL_REWARD_WEIGHTS = (1.5, 0.4, 0.1)
-# The window keeps rows younger than this many temporal length scales (ours; the authors' code keeps 1.993, where
-# the Matern nu=1.5 correlation falls to 1%: docs/design_notes.md).
-WINDOW_LENGTH_SCALES = 2.0
+# The authors' code's GP (docs/calibration.md): temporal length scale 3.0, and a window of 1.993 length scales, where
+# the Matern nu=1.5 correlation falls to 1%.
+AUTHORS_TIME_LENGTH_SCALE = 3.0
+AUTHORS_WINDOW_LENGTH_SCALES = 1.993
 DETECTION_POSITIONS = ("target", "agent")
 # When agents sense: at the step's end (ours), every fixed distance of own travel, or every fixed time (see Sensing).
 SAMPLINGS = ("step_end", "travel", "clock")
 # The authors' code records a sample every 0.1 of travel (at unit speed, every 0.1 time units).
 AUTHORS_SAMPLE_SPACING = 0.1
-# The regime calibrated against the paper's Table I, training-free (docs/calibration.md): the authors' code's GP
-# (temporal length scale 3.0; window 1.993 length scales, where the Matern nu=1.5 correlation falls to 1%) and its
-# sensing (a sample every 0.1 of travel: at unit speed every 0.1 time units, for every agent, also while it waits).
-# ``parallel_env(**CALIBRATED_REGIME)`` gives it; it becomes the default when models retrained in it land.
-CALIBRATED_REGIME: dict[str, Any] = {
-    "time_length_scale": 3.0,
-    "window_length_scales": 1.993,
-    "sampling": "clock",
-    "sample_spacing": AUTHORS_SAMPLE_SPACING,
+# The defaults are the regime calibrated against the paper's Table I, training-free (docs/calibration.md): the
+# authors' GP and sensing (a sample every 0.1 time units, for every agent, also while it waits). The regime of our
+# releases before it (a belief that forgets within a few steps, one sample per step end) stays reachable:
+# ``parallel_env(**SHORT_MEMORY_REGIME)``.
+SHORT_MEMORY_REGIME: dict[str, Any] = {
+    "time_length_scale": 0.4,
+    "window_length_scales": 2.0,
+    "sampling": "step_end",
 }
 # Where the information gain is measured: over the graph's nodes (paper) or at the targets' true positions (ours).
 INFO_GAIN_SITES = ("nodes", "targets")
@@ -246,11 +248,11 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     :param info_gain_at: where IG measures the variance reduction: "nodes" (paper: averaged over the graph's nodes)
         or "targets" (at each target's true position, a privileged training signal; see the Rewards section)
     :param space_length_scale: spatial length scale of the GP kernel (authors' code: 0.1)
-    :param time_length_scale: temporal length scale of the GP kernel, time units (ours: 0.4)
-    :param window_length_scales: rows older than this many temporal length scales are forgotten (ours: 2.0)
-    :param sampling: when the agents sense: "step_end" (once, at the node each reaches, at the step's end; ours),
-        "travel" (every ``sample_spacing`` of each agent's own travel; a waiting agent senses nothing) or "clock"
-        (every ``sample_spacing`` time units, the same instants for all agents, moving or waiting; see Sensing)
+    :param time_length_scale: temporal length scale of the GP kernel, time units (authors' code: 3.0)
+    :param window_length_scales: rows older than this many temporal length scales are forgotten (authors' code: 1.993)
+    :param sampling: when the agents sense: "clock" (every ``sample_spacing`` time units, the same instants for all
+        agents, moving or waiting; the authors' code, default), "travel" (every ``sample_spacing`` of each agent's own
+        travel; a waiting agent senses nothing) or "step_end" (once, at the node each reaches, at the step's end)
     :param sample_spacing: the distance (``"travel"``) or time (``"clock"``) between samples (authors' code: 0.1)
     :param mission_end: how the budget's last step ends an episode, "truncation" or "termination" (Episode end)
     :param communication: what an agent observes, the team's belief and positions ("shared"), its own measurements
@@ -285,9 +287,9 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         detection_position: str = "target",
         info_gain_at: str = "nodes",
         space_length_scale: float = 0.1,
-        time_length_scale: float = 0.4,
-        window_length_scales: float = WINDOW_LENGTH_SCALES,
-        sampling: str = "step_end",
+        time_length_scale: float = AUTHORS_TIME_LENGTH_SCALE,
+        window_length_scales: float = AUTHORS_WINDOW_LENGTH_SCALES,
+        sampling: str = "clock",
         sample_spacing: float = AUTHORS_SAMPLE_SPACING,
         mission_end: str = "truncation",
         communication: str = "shared",
@@ -531,7 +533,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         belief = self._belief
         for each in (belief, *self._agent_beliefs):
             each.forget_before(self.time - each.window)
-        _, var_before = belief.predict_at_query_points([self.time])
+        n_kept = belief.n_rows
         target_var_before = self._variance_at_targets() if self.info_gain_at == "targets" else None
         self._record_observations(origins, move_lengths, start_time)
         # The team belief's prediction feeds the shared features and the node-averaged IG; skipped if neither needs it.
@@ -539,6 +541,9 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         if self.communication == "shared" or self.info_gain_at == "nodes":
             team_prediction = self._node_prediction(belief)
         self._update_features(team_prediction)
+        # The variance before this step's observations, derived from the prediction after them (cheaper than a
+        # prediction before them).
+        _, var_before = belief.predict_without_newest(belief.n_rows - n_kept, [self.time])
 
         if self.info_gain_at == "targets":
             info_gain = float((target_var_before - self._variance_at_targets()).sum())

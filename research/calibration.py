@@ -39,9 +39,12 @@ DEFAULT_CELL = (200, 3)
 # The candidates: env keywords and where each comes from (docs/calibration.md).
 AUTHORS_GP = {"time_length_scale": 3.0, "window_length_scales": 1.993}
 CANDIDATES: dict[str, tuple[dict[str, object], str]] = {
-    "today": ({}, "today's defaults: temporal length scale 0.4, window 2 length scales, one sample per step"),
+    "short_memory": (
+        {"time_length_scale": 0.4, "window_length_scales": 2.0, "sampling": "step_end"},
+        "the defaults before this calibration: temporal length scale 0.4, window 2 length scales, one sample per step",
+    ),
     "authors_gp": (
-        AUTHORS_GP,
+        {**AUTHORS_GP, "sampling": "step_end"},
         "the authors' GP: temporal length scale 3.0, window 1.993 length scales (5.979); one sample per step",
     ),
     "travel": (
@@ -154,7 +157,7 @@ def candidate_report(name: str) -> str:
     """The candidate's tables (ours / Table I per cell) and its bars, in Markdown."""
     env_kwargs, source = CANDIDATES[name]
     means = read_means(name)
-    keywords = ", ".join(f"`{key}={value!r}`" for key, value in env_kwargs.items()) or "none (today's defaults)"
+    keywords = ", ".join(f"`{key}={value!r}`" for key, value in env_kwargs.items()) or "none (the defaults)"
     lines = [f"### `{name}`", "", f"Env keywords: {keywords}. {source}.", ""]
     lines += ["Each cell: ours / Table I (mean of 10 runs, seeds 100000-100009).", ""]
     for metric in METRICS:

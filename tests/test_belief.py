@@ -327,10 +327,10 @@ def dense_prediction(beliefs: TargetBeliefs, times: list[float]) -> tuple[np.nda
 
 @pytest.mark.parametrize("n_nodes", [100, 400])
 def test_calibrated_episode_tables_match_a_dense_solve(n_nodes):
-    """Every step of a calibrated-regime episode (both solver paths, the kernel kept between predictions): 1e-9."""
+    """Every step of a default (calibrated) episode (both solver paths, the kernel kept between predictions): 1e-9."""
     from compass_sb3.envs import persistent_monitoring_v0
 
-    env = persistent_monitoring_v0.parallel_env(n_nodes=n_nodes, **persistent_monitoring_v0.CALIBRATED_REGIME)
+    env = persistent_monitoring_v0.parallel_env(n_nodes=n_nodes)
     rng = np.random.default_rng(n_nodes)
     observations, _ = env.reset(seed=3)
     solvers = set()

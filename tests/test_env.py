@@ -497,7 +497,9 @@ def test_mission_end_rejects_unknown_values():
 
 
 def test_without_communication_each_agent_observes_the_gp_of_its_own_measurements():
-    env = make_env(communication="none", obs_dtype="float32", pool_stride=1, history=4, sensing_radius=0.25)
+    # one sample per agent and step, so that every row is stamped with a step's time (the log's keys)
+    env = make_env(communication="none", obs_dtype="float32", pool_stride=1, history=4, sensing_radius=0.25,
+                   sampling="step_end")  # fmt: skip
     n = env.n_targets
     rng = np.random.default_rng(3)
     observations, _ = env.reset(seed=5)
@@ -785,7 +787,7 @@ def test_targets_do_not_move_at_zero_speed():
 
 
 def test_visits_count_detections_within_sensing_radius():
-    env = make_env(sensing_radius=0.2, budget=25)
+    env = make_env(sensing_radius=0.2, budget=25, sampling="step_end")  # one sample per agent, at its node
     rng = np.random.default_rng(13)
     observations, _ = env.reset(seed=9)
 
@@ -817,7 +819,7 @@ def _step_log(env, steps: int, rng) -> dict[float, tuple[np.ndarray, np.ndarray]
 
 
 def test_detection_position_agent_records_rows_at_agent_nodes():
-    env = make_env(detection_position="agent", sensing_radius=0.3)
+    env = make_env(detection_position="agent", sensing_radius=0.3, sampling="step_end")
     log = _step_log(env, 8, np.random.default_rng(14))
     belief = env._belief
     assert belief.n_rows > 0 and belief.member.all()
@@ -830,7 +832,7 @@ def test_detection_position_agent_records_rows_at_agent_nodes():
 
 
 def test_detection_position_target_records_hits_at_targets():
-    env = make_env(detection_position="target", sensing_radius=0.3)
+    env = make_env(detection_position="target", sensing_radius=0.3, sampling="step_end")
     log = _step_log(env, 8, np.random.default_rng(14))
     belief = env._belief
     n_hit_rows = 0
@@ -855,7 +857,8 @@ def test_detection_position_target_records_hits_at_targets():
 
 def test_agents_sharing_a_node_make_one_observation():
     for seed in range(50):
-        env = make_env(n_nodes=30, k_neighbors=4, n_agents=2, detection_position="agent", pool_stride=1)
+        env = make_env(n_nodes=30, k_neighbors=4, n_agents=2, detection_position="agent", pool_stride=1,
+                       sampling="step_end")  # fmt: skip
         observations, _ = env.reset(seed=seed)
         slots = [
             {int(v): i for i, v in enumerate(env.graph.neighbors[node]) if env.graph.neighbor_mask[node, i]}
@@ -887,7 +890,8 @@ def test_graph_parameters_without_any_valid_graph_fail_at_construction():
 
 # Regression: before 223a122 such a step forgot every row and the zero-row prediction raised ValueError.
 def test_step_longer_than_the_window_does_not_crash():
-    env = make_env(n_nodes=30, time_length_scale=1e-3)  # window 2e-3, far shorter than any edge
+    # window 2e-3, far shorter than any edge; one sample per agent at the step's end
+    env = make_env(n_nodes=30, time_length_scale=1e-3, sampling="step_end")
     rng = np.random.default_rng(15)
     observations, _ = env.reset(seed=0)
     observations, rewards, *_ = env.step(masked_actions(rng, observations))
@@ -916,7 +920,8 @@ def _check_mission_step(env, observations, rewards, infos, stamps: list[float]) 
 
 
 def test_500_step_mission_is_finite_and_bounded():
-    env = persistent_monitoring_v0.parallel_env(n_nodes=100, budget=500)
+    # one sample per agent and step (the row bound below counts steps); the defaults' rows: test_env_limits.py
+    env = persistent_monitoring_v0.parallel_env(n_nodes=100, budget=500, **persistent_monitoring_v0.SHORT_MEMORY_REGIME)
     rng = np.random.default_rng(16)
     start = time.perf_counter()
     observations, _ = env.reset(seed=11)
@@ -1059,9 +1064,11 @@ def test_clock_sampling_counts_a_visit_per_instant_and_matches_sklearn():
     np.testing.assert_allclose(frame[:, n : 2 * n], std_now.T, atol=1e-5)
 
 
-def test_calibrated_regime_is_a_valid_setting_with_default_keywords_unchanged():
-    env = persistent_monitoring_v0.parallel_env(**persistent_monitoring_v0.CALIBRATED_REGIME)
+def test_defaults_are_the_calibrated_regime_and_the_short_memory_regime_stays_valid():
+    default = persistent_monitoring_v0.parallel_env()
+    assert (default.sampling, default.sample_spacing) == ("clock", 0.1)
+    assert (default.time_length_scale, default.window_length_scales) == (3.0, 1.993)
+    env = persistent_monitoring_v0.parallel_env(**persistent_monitoring_v0.SHORT_MEMORY_REGIME)
+    assert (env.sampling, env.time_length_scale, env.window_length_scales) == ("step_end", 0.4, 2.0)
     observations, _ = env.reset(seed=0)
     assert all(env.observation_space(agent).contains(obs) for agent, obs in observations.items())
-    default = persistent_monitoring_v0.parallel_env()
-    assert (default.sampling, default.time_length_scale, default.window_length_scales) == ("step_end", 0.4, 2.0)

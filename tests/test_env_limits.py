@@ -97,7 +97,7 @@ INSIDE = [
     {"time_length_scale": 1e-6, "horizon": 1e6},  # the largest (horizon / time_length_scale)^2
     {"window_length_scales": 1e-6},
     {"window_length_scales": 1e6},
-    {"sample_spacing": 1e-6},  # unused with sampling="step_end"
+    {"sample_spacing": 1e-6, "sampling": "step_end"},  # unused with sampling="step_end"
     {"sample_spacing": 1e6, "sampling": "clock"},
     {"sample_spacing": 1e6, "sampling": "travel"},
 ]
@@ -117,17 +117,18 @@ def test_the_largest_graph_resets_and_steps():
 # --------------------------------------------------------------------------------- bounds of keyword combinations
 def test_gp_rows_of_a_long_step_end_mission_are_bounded_by_the_budget():
     largest = pm.MAX_WINDOW_ROWS // SMALL_ENV["n_agents"] - 1  # n_agents x (budget + 1) rows at most
-    _resets_and_steps(budget=largest)
-    _refused(f"budget must be at most {largest} with n_agents=3 and sampling='step_end'", budget=largest + 1)
+    _resets_and_steps(budget=largest, sampling="step_end")
+    _refused(f"budget must be at most {largest} with n_agents=3 and sampling='step_end'", budget=largest + 1,
+             sampling="step_end")  # fmt: skip
 
 
 @pytest.mark.parametrize("sampling", ["clock", "travel"])
 def test_gp_rows_of_dense_sampling_are_bounded_by_the_spacing(sampling):
-    m, window = SMALL_ENV["n_agents"], 2.0 * 0.4
+    m, window = SMALL_ENV["n_agents"], pm.AUTHORS_WINDOW_LENGTH_SCALES * pm.AUTHORS_TIME_LENGTH_SCALE
     span = min(window + np.sqrt(2), SMALL_ENV["budget"] * np.sqrt(2))
     smallest = span / (pm.MAX_WINDOW_ROWS / m - 1)  # n_agents x (span / spacing + 1) rows at most
     _resets_and_steps(sampling=sampling, sample_spacing=smallest * (1 + 1e-9))
-    _refused(f"sample_spacing must be at least {smallest:.3g} with n_agents=3, budget=12 and a window of 0.8",
+    _refused(f"sample_spacing must be at least {smallest:.3g} with n_agents=3, budget=12 and a window of 5.98",
              sampling=sampling, sample_spacing=smallest * (1 - 1e-9))  # fmt: skip
 
 
@@ -156,7 +157,7 @@ def test_node_history_is_bounded_by_its_entries():
         {"n_nodes": 400, "k_neighbors": 10, "n_agents": 5, "n_targets": 8, "budget": 30},  # the paper's largest
         {"n_nodes": 30, "k_neighbors": 6, "n_agents": 2, "n_targets": 2, "budget": 10},  # the Tiny zoo block
         {"info_gain_at": "targets"},  # the full-setting zoo blocks
-        {**pm.CALIBRATED_REGIME, "communication": "none"},
+        {**pm.SHORT_MEMORY_REGIME, "communication": "none"},
         {"budget": 500, "sampling": "travel"},  # long missions
     ],
 )

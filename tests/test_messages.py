@@ -14,7 +14,7 @@ from compass_sb3.messages import HEADER, VERSION, MeasurementMessage, decode, ma
 SETTINGS = (
     dict(sensing_radius=0.3),
     dict(sensing_radius=0.3, sampling="travel", sample_spacing=0.02),
-    dict(sensing_radius=0.3, n_targets=9, **persistent_monitoring_v0.CALIBRATED_REGIME),
+    dict(sensing_radius=0.3, n_targets=9, **persistent_monitoring_v0.SHORT_MEMORY_REGIME),
     dict(sensing_radius=0.3, sampling="clock", sample_spacing=0.01, detection_position="agent"),
 )
 

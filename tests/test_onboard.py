@@ -28,7 +28,7 @@ TINY = dict(n_nodes=30, k_neighbors=6, n_agents=3, n_targets=2, budget=12)
 TINY_NET = dict(d_model=16, n_heads=2)
 # STAMP*: one network per agent, no centralized critic (as the shipped stamp_star models)
 PER_AGENT = dict(share_parameters=False, centralized_critic=False)
-REGIMES = {"default": {}, "calibrated": persistent_monitoring_v0.CALIBRATED_REGIME}
+REGIMES = {"default": {}, "short_memory": persistent_monitoring_v0.SHORT_MEMORY_REGIME}
 SHIPPED_STEPS = 4
 BELIEF_TOLERANCE = 1e-9
 

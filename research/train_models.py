@@ -1,0 +1,167 @@
+"""Train the six models that ``models/`` ships (issue 30), two at a time, each resumable from its checkpoints.
+
+Each run is ``compass train`` on the CPU block of its zoo config at the paper's default setting, with its own log
+folder ``runs/models/<name>/`` (run folders, TensorBoard events, ``train.log``). Started again after a stop (a killed
+session, a crash), a run goes on from the newest model file it wrote (a checkpoint every 48 000 agent steps, or the
+model saved on an interrupt) for the agent steps it still lacks; a run that reached its steps is skipped::
+
+    nohup nice -n 5 python research/train_models.py > runs/models/queue.log 2>&1 &
+    python research/train_models.py --status      # agent steps of each run, its newest file, its explained variance
+
+Each ``compass train`` runs one BLAS and one torch thread, so two runs share the two cores without oversubscribing
+them. Killing this script (even with SIGKILL) ends the runs it started; their checkpoints stay.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+LOGS = ROOT / "runs" / "models"
+ENV_ID = "PersistentMonitoringCPU-v0"
+# The CPU block's n_timesteps (zoo_configs/*.yml); a run ends at the first whole rollout past it (1 003 200).
+AGENT_STEPS = 1_000_000
+SAVE_FREQ = 48_000
+EVAL_FREQ = 96_000
+EVAL_EPISODES = 5
+PARALLEL_RUNS = 2
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run: its name (its log folder), its zoo config and its seed."""
+
+    name: str
+    config: str
+    seed: int
+
+    @property
+    def folder(self) -> Path:
+        return LOGS / self.name
+
+
+# The paper's COMPASS (two training seeds), STAMP* as the paper defines it, and its three ablations. The slowest
+# (STAMP*: one network per agent, a belief per agent) goes first, so that it does not run alone at the end.
+RUNS = (
+    Run("stamp_star_no_communication", "zoo_configs/stamp_star_no_communication.yml", 1),
+    Run("compass", "zoo_configs/compass.yml", 1),
+    Run("compass_seed11", "zoo_configs/compass.yml", 11),
+    Run("no_presence", "zoo_configs/compass_no_presence.yml", 1),
+    Run("no_spatial_attention", "zoo_configs/compass_no_spatial_attention.yml", 1),
+    Run("no_temporal_attention", "zoo_configs/compass_no_temporal_attention.yml", 1),
+)
+
+
+def agent_steps_of(model_file: Path) -> int:
+    """The agent steps a saved model was trained for (SB3's ``num_timesteps`` in the zip's ``data``; no unpickling)."""
+    with zipfile.ZipFile(model_file) as archive:
+        return int(json.loads(archive.read("data"))["num_timesteps"])
+
+
+def newest_model(run: Run) -> tuple[int, Path | None]:
+    """The model file of ``run`` trained furthest (a final model or a checkpoint) and its agent steps."""
+    best: tuple[int, Path | None] = (0, None)
+    for model_file in sorted(run.folder.glob(f"compass_ppo/{ENV_ID}_*/*.zip")):
+        if model_file.name == "best_model.zip":
+            continue
+        try:
+            steps = agent_steps_of(model_file)
+        except (zipfile.BadZipFile, KeyError, ValueError):
+            continue  # a file being written when the run was stopped
+        if steps > best[0]:
+            best = (steps, model_file)
+    return best
+
+
+def _end_with_parent() -> None:
+    """In the child: receive SIGTERM when this script ends, even by SIGKILL (Linux)."""
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def start(run: Run) -> subprocess.Popen[bytes]:
+    """Start ``run``'s ``compass train``, from scratch or from its newest model file."""
+    steps, model_file = newest_model(run)
+    command = [sys.executable, "-m", "compass_sb3.cli", "train", "--algo", "compass_ppo", "--env", ENV_ID,
+               "-conf", run.config, "--seed", str(run.seed), "-f", str(run.folder), "-tb", str(run.folder / "tb"),
+               "--save-freq", str(SAVE_FREQ), "--eval-freq", str(EVAL_FREQ),
+               "--eval-episodes", str(EVAL_EPISODES)]  # fmt: skip
+    if model_file is not None:
+        command += ["-i", str(model_file), "-n", str(AGENT_STEPS - steps)]
+    run.folder.mkdir(parents=True, exist_ok=True)
+    log = open(run.folder / "train.log", "ab")  # noqa: SIM115 (the child keeps it open)
+    log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} from {model_file} ({steps} agent steps)\n".encode())
+    log.flush()
+    return subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **ONE_THREAD},
+                            preexec_fn=_end_with_parent)  # fmt: skip
+
+
+def train_all(runs: tuple[Run, ...], parallel: int) -> int:
+    """Run every unfinished run of ``runs``, ``parallel`` at a time; the number of runs that failed."""
+    waiting = [run for run in runs if newest_model(run)[0] < AGENT_STEPS]
+    running: dict[Run, subprocess.Popen[bytes]] = {}
+    failed = 0
+    while waiting or running:
+        while waiting and len(running) < parallel:
+            run = waiting.pop(0)
+            running[run] = start(run)
+            print(f"{time.strftime('%H:%M:%S')} started {run.name} (pid {running[run].pid})", flush=True)
+        time.sleep(10)
+        for run, process in list(running.items()):
+            if process.poll() is not None:
+                del running[run]
+                print(f"{time.strftime('%H:%M:%S')} {run.name} ended, rc {process.returncode}", flush=True)
+                failed += process.returncode != 0
+    return failed
+
+
+def explained_variance(run: Run) -> float | None:
+    """The last ``train/explained_variance`` SB3 logged to TensorBoard in ``run``'s events (None: none yet)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    last: tuple[int, float] | None = None
+    for events in sorted(run.folder.glob("tb/**/events.out.tfevents.*")):
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        if "train/explained_variance" in accumulator.Tags()["scalars"]:
+            point = accumulator.Scalars("train/explained_variance")[-1]
+            if last is None or point.step > last[0]:
+                last = (point.step, point.value)
+    return None if last is None else last[1]
+
+
+def print_status(runs: tuple[Run, ...]) -> None:
+    """One line per run: agent steps, newest model file, last explained variance of the critic."""
+    for run in runs:
+        steps, model_file = newest_model(run)
+        variance = explained_variance(run)
+        shown = "-" if variance is None else f"{variance:.3f}"
+        print(f"{run.name:30s} {steps:>9d} / {AGENT_STEPS}  explained variance {shown:>6s}  {model_file}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--status", action="store_true", help="print each run's progress and stop")
+    parser.add_argument("--only", nargs="+", choices=[run.name for run in RUNS], help="these runs only")
+    parser.add_argument("--parallel", type=int, default=PARALLEL_RUNS, choices=(1, 2), help="runs at a time")
+    args = parser.parse_args(argv)
+    runs = tuple(run for run in RUNS if args.only is None or run.name in args.only)
+    if args.status:
+        print_status(runs)
+        return 0
+    return 1 if train_all(runs, args.parallel) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

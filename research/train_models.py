@@ -7,6 +7,7 @@ model saved on an interrupt) for the agent steps it still lacks; a run that reac
 
     nohup nice -n 5 python research/train_models.py > runs/models/queue.log 2>&1 &
     python research/train_models.py --status      # agent steps of each run, its newest file, its explained variance
+    python research/train_models.py --ship        # all six finished: their final models into models/, the manifest
 
 Each ``compass train`` runs one BLAS and one torch thread, so two runs share the two cores without oversubscribing
 them. Killing this script (even with SIGKILL) ends the runs it started; their checkpoints stay.
@@ -16,8 +17,10 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import inspect
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -25,6 +28,7 @@ import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 LOGS = ROOT / "runs" / "models"
@@ -41,27 +45,36 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 @dataclass(frozen=True)
 class Run:
-    """One training run: its name (its log folder), its zoo config and its seed."""
+    """One training run: its name (its log folder and model file), its zoo config, its seed, its manifest entry."""
 
     name: str
     config: str
     seed: int
+    method: str
+    tag: str | None = None
 
     @property
     def folder(self) -> Path:
         return LOGS / self.name
 
+    @property
+    def model_file(self) -> str:
+        """The shipped model's name in models/."""
+        return f"{self.name}_k200_m3.zip"
+
 
 # The paper's COMPASS (two training seeds), STAMP* as the paper defines it, and its three ablations. The slowest
 # (STAMP*: one network per agent, a belief per agent) goes first, so that it does not run alone at the end.
 RUNS = (
-    Run("stamp_star_no_communication", "zoo_configs/stamp_star_no_communication.yml", 1),
-    Run("compass", "zoo_configs/compass.yml", 1),
-    Run("compass_seed11", "zoo_configs/compass.yml", 11),
-    Run("no_presence", "zoo_configs/compass_no_presence.yml", 1),
-    Run("no_spatial_attention", "zoo_configs/compass_no_spatial_attention.yml", 1),
-    Run("no_temporal_attention", "zoo_configs/compass_no_temporal_attention.yml", 1),
+    Run("stamp_star_no_communication", "zoo_configs/stamp_star_no_communication.yml", 1, "stamp_star_no_communication"),
+    Run("compass", "zoo_configs/compass.yml", 1, "compass"),
+    Run("compass_seed11", "zoo_configs/compass.yml", 11, "compass", tag="seed11"),
+    Run("no_presence", "zoo_configs/compass_no_presence.yml", 1, "no_presence"),
+    Run("no_spatial_attention", "zoo_configs/compass_no_spatial_attention.yml", 1, "no_spatial_attention"),
+    Run("no_temporal_attention", "zoo_configs/compass_no_temporal_attention.yml", 1, "no_temporal_attention"),
 )
+# The setting's keywords, always listed in a manifest entry (the env's other keywords only where not the default).
+SETTING_KEYS = ("n_nodes", "n_agents", "n_targets", "budget")
 
 
 def agent_steps_of(model_file: Path) -> int:
@@ -150,15 +163,64 @@ def print_status(runs: tuple[Run, ...]) -> None:
         print(f"{run.name:30s} {steps:>9d} / {AGENT_STEPS}  explained variance {shown:>6s}  {model_file}")
 
 
+def manifest_entry(run: Run, model_file: Path) -> dict[str, Any]:
+    """``run``'s entry of models/manifest.json, from its run record (config.yml) and its model file."""
+    import yaml
+
+    from compass_sb3.envs.persistent_monitoring_v0 import PersistentMonitoringEnv
+    from compass_sb3.manifest import file_sha256
+    from compass_sb3.zoo import parse_policy_kwargs
+
+    config = yaml.safe_load((model_file.parent / ENV_ID / "config.yml").read_text())
+    defaults = {name: p.default for name, p in inspect.signature(PersistentMonitoringEnv.__init__).parameters.items()}
+    env_kwargs = {key: value for key, value in config["env_kwargs"].items()
+                  if key in SETTING_KEYS or value != _plain(defaults[key])}  # fmt: skip
+    return {"file": run.model_file, "method": run.method, "tag": run.tag, "env_id": ENV_ID, "env_kwargs": env_kwargs,
+            "agent_steps": agent_steps_of(model_file), "sha256": file_sha256(model_file),
+            "size_bytes": model_file.stat().st_size,
+            "policy_kwargs": parse_policy_kwargs(config["policy_kwargs"], run.config)}  # fmt: skip
+
+
+def _plain(value: Any) -> Any:
+    """A default as the run record's YAML holds it (tuples as lists)."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+def ship(runs: tuple[Run, ...], models: Path) -> None:
+    """Copy each run's final model into ``models`` and write its manifest; remove the models it no longer lists."""
+    from compass_sb3.files import atomic_path, write_text_atomic
+    from compass_sb3.manifest import MANIFEST_NAME
+
+    finals = {run: newest_model(run) for run in runs}
+    unfinished = [run.name for run, (steps, _) in finals.items() if steps < AGENT_STEPS]
+    if unfinished:
+        raise SystemExit(f"--ship: runs not finished: {', '.join(unfinished)} (python {__file__} --status)")
+    entries = []
+    for run, (_, model_file) in finals.items():
+        assert model_file is not None  # every run is finished
+        with atomic_path(models / run.model_file) as target:
+            shutil.copyfile(model_file, target)
+        entries.append(manifest_entry(run, model_file))
+    write_text_atomic(models / MANIFEST_NAME, json.dumps(entries, indent=2) + "\n")
+    for stale in sorted(set(models.glob("*.zip")) - {models / run.model_file for run in runs}):
+        stale.unlink()
+        print(f"removed {stale}")
+    print(f"wrote {len(entries)} models and {models / MANIFEST_NAME}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--status", action="store_true", help="print each run's progress and stop")
+    parser.add_argument("--ship", action="store_true", help="copy the six final models into models/ with a manifest")
     parser.add_argument("--only", nargs="+", choices=[run.name for run in RUNS], help="these runs only")
     parser.add_argument("--parallel", type=int, default=PARALLEL_RUNS, choices=(1, 2), help="runs at a time")
     args = parser.parse_args(argv)
     runs = tuple(run for run in RUNS if args.only is None or run.name in args.only)
     if args.status:
         print_status(runs)
+        return 0
+    if args.ship:
+        ship(RUNS, ROOT / "models")
         return 0
     return 1 if train_all(runs, args.parallel) else 0
 

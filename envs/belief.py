@@ -51,10 +51,9 @@ def matern32(scaled_sq_dist: np.ndarray) -> np.ndarray:
 def _matern32_in_place(scaled_sq_dist: np.ndarray, decay: np.ndarray | None = None) -> np.ndarray:
     """:func:`matern32` written over its (float) argument; ``decay``, of its shape, is overwritten if given."""
     r = np.sqrt(scaled_sq_dist, out=scaled_sq_dist)
-    r *= SQRT3
-    decay = np.negative(r, out=decay)
+    decay = np.multiply(r, -SQRT3, out=decay)  # -sqrt(3) r
+    np.subtract(1.0, decay, out=r)
     np.exp(decay, out=decay)
-    r += 1.0
     r *= decay
     return r
 
@@ -121,6 +120,9 @@ class TargetBeliefs:
         self.shared = np.empty(0, dtype=bool)
         self.shared_precision = np.empty((0, 0))
         self._row_query_sq_dist = np.empty((0, len(self.query_points)))
+        # The kernel between every row and the rows outside the shared set (n, n - n_U), columns in table order:
+        # what the solver's folds need, grown by the appends' kernel instead of recomputed per solver.
+        self._unshared_kernel = np.empty((0, 0))
         self._solver: _Solver | _DenseSolver | None = None
         self._updates = 0
         # Rows forgotten since the reset: a row's number since the reset is this plus its position in the table.
@@ -162,20 +164,30 @@ class TargetBeliefs:
         if len(rows) == 0:
             return
         shared = 2 * member.sum(0) >= self.n_targets
-        new = rows[shared]
-        precision = self.shared_precision
-        p_cross = np.zeros((len(precision), len(new)))  # P K_UB (old shared rows by new ones)
-        before = _Append(self.n_rows, len(rows), precision, p_cross, self._solver)
-        if len(new) and not self.shared.any():
-            self.shared_precision = np.linalg.inv(self._jittered_kernel(new))
-        elif len(new):
-            cross = self.kernel(self.rows[self.shared], new)
+        n_old, precision = self.n_rows, self.shared_precision
+        table_rows = np.concatenate([self.rows, rows])
+        # One kernel for every pair that involves a new row: the Schur update and the unshared rows' kernel read it.
+        new_kernel = self.kernel(table_rows, rows)  # (n_old + b, b)
+        new_block = new_kernel[n_old:][shared][:, shared]
+        new_block[np.diag_indices_from(new_block)] += self.jitter
+        p_cross = np.zeros((len(precision), len(new_block)))  # P K_UB (old shared rows by new ones)
+        before = _Append(n_old, len(rows), precision, p_cross, self._solver)
+        if len(new_block) and not len(precision):
+            self.shared_precision = np.linalg.inv(new_block)
+        elif len(new_block):
+            cross = new_kernel[:n_old][self.shared][:, shared]
             p_cross = before.p_cross = precision @ cross
-            schur_inv = np.linalg.inv(self._jittered_kernel(new) - cross.T @ p_cross)
+            schur_inv = np.linalg.inv(new_block - cross.T @ p_cross)
             top_right = -p_cross @ schur_inv
-            self.shared_precision = np.block([[precision - top_right @ p_cross.T, top_right],
-                                              [top_right.T, schur_inv]])  # fmt: skip
-        self.rows = np.concatenate([self.rows, rows])
+            n_shared = len(precision)
+            grown = np.empty((n_shared + len(new_block),) * 2)
+            np.subtract(precision, top_right @ p_cross.T, out=grown[:n_shared, :n_shared])
+            grown[:n_shared, n_shared:] = top_right
+            grown[n_shared:, :n_shared] = top_right.T
+            grown[n_shared:, n_shared:] = schur_inv
+            self.shared_precision = grown
+        self._unshared_kernel = _grown_unshared_kernel(self._unshared_kernel, new_kernel, self.shared, ~shared)
+        self.rows = table_rows
         self.values = np.concatenate([self.values, np.where(member, values, 0.0)], axis=1)
         self.member = np.concatenate([self.member, member], axis=1)
         self.shared = np.concatenate([self.shared, shared])
@@ -198,6 +210,7 @@ class TargetBeliefs:
         self.rows = self.rows[n_old:]
         self.values = self.values[:, n_old:]
         self.member = self.member[:, n_old:]
+        self._unshared_kernel = self._unshared_kernel[n_old:, n_old - u_old :]
         self.shared = self.shared[n_old:]
         self._row_query_sq_dist = self._row_query_sq_dist[n_old:]
         self._n_forgotten += n_old
@@ -258,7 +271,8 @@ class TargetBeliefs:
 
         :return: mean (N, Q) and variance (N, Q)
         """
-        return self._current_solver().predict(cross, None, self._scratch)
+        mean, var, _ = self._current_solver().predict(cross, None, self._scratch)
+        return mean, var
 
     def _current_solver(self) -> _Solver | _DenseSolver:
         if self._solver is None:
@@ -274,14 +288,12 @@ class TargetBeliefs:
     def predict_at_query_points(self, times: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at the query points for each time in ``times``: (N, T * Q), time-major."""
         times = np.atleast_1d(np.asarray(times, dtype=float))
-        cross = self._query_kernel(times)
-        solver = self._current_solver()
-        weights = solver.weights(cross)
+        mean, var, weights = self._current_solver().predict(self._query_kernel(times), None, self._scratch)
         n_query = len(self.query_points)
         kept = {} if weights is None else {t: weights[:, i * n_query : (i + 1) * n_query]
                                            for i, t in enumerate(times.tolist())}  # fmt: skip
         self._kept_weights = (self._changes, kept)
-        return solver.predict(cross, weights, self._scratch)
+        return mean, var
 
     def predict_without_newest(self, n_rows: int, times: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`predict_at_query_points` of the table without its newest ``n_rows`` rows: the posterior before
@@ -302,21 +314,23 @@ class TargetBeliefs:
         last = self._last_append
         if last is None or last.change != self._changes or last.n_added != n_rows:
             precision = np.linalg.inv(self._jittered_kernel(self.rows[:n_old][self.shared[:n_old]]))
-            solver = self._solver_of_leading(n_old, precision)
-            return solver.predict(cross, None, self._scratch)
+            mean, var, _ = self._solver_of_leading(n_old, precision).predict(cross, None, self._scratch)
+            return mean, var
         if last.solver is None:
             last.solver = self._solver_of_leading(n_old, last.precision)
         solver = last.solver
         change, kept = self._kept_weights
         if isinstance(solver, _DenseSolver) or change != self._changes or not all(t in kept for t in times.tolist()):
-            return solver.predict(cross, None, self._scratch)
+            mean, var, _ = solver.predict(cross, None, self._scratch)
+            return mean, var
         n_query, n_shared = len(self.query_points), len(last.precision)
         weights = np.empty((n_shared, len(times) * n_query))
         for i, t in enumerate(times.tolist()):
             after, columns = kept[t], slice(i * n_query, (i + 1) * n_query)
             np.matmul(last.p_cross, after[n_shared:], out=weights[:, columns])
             weights[:, columns] += after[:n_shared]
-        return solver.predict(cross, weights, self._scratch)
+        mean, var, _ = solver.predict(cross, weights, self._scratch)
+        return mean, var
 
     def predict(self, xy: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of every target at points ``xy`` (Q, 2) at time ``t``."""
@@ -351,11 +365,13 @@ class _Solver:
     """
 
     def __init__(self, beliefs: TargetBeliefs, n_rows: int, precision: np.ndarray) -> None:
-        member, rows, values = beliefs.member[:, :n_rows], beliefs.rows[:n_rows], beliefs.values[:, :n_rows]
+        member, values = beliefs.member[:, :n_rows], beliefs.values[:, :n_rows]
         is_shared = beliefs.shared[:n_rows]
         self.precision = precision
         self.shared = np.flatnonzero(is_shared)
-        self.extra = np.flatnonzero(~is_shared & member.any(0))  # rows outside U that some target owns
+        unshared = np.flatnonzero(~is_shared)
+        owned = member[:, unshared].any(0)
+        self.extra = unshared[owned]  # rows outside U that some target owns
         self.active = np.asarray(member.any(1))
         shared_member = member[:, self.shared]
         self.dropped = np.flatnonzero(~shared_member.all(0))  # positions in U that some target does not own
@@ -364,44 +380,57 @@ class _Solver:
         # without rows keeps the prior and folds nothing).
         folded = np.concatenate([~shared_member[:, self.dropped], member[:, self.extra]], axis=1) & self.active[:, None]
         self.index, mask = _padded(folded)
+        # What one product with the shared rows' kernel k_U gives at each prediction: the mean's c^T k_U, and then
+        # K_XU P k_U (for the extra rows' residuals) when there are folds.
+        self.projection = self.coefficients
         if not self.index.shape[1]:
             return
-        k_ux = beliefs.kernel(rows[self.shared], rows[self.extra])
+        extra_kernel = beliefs._unshared_kernel[:n_rows, : len(unshared)][:, owned]  # (n, n_X): every row, X
+        k_ux = extra_kernel[self.shared]
         p_k_ux = precision @ k_ux  # Y for every extra row
-        self.k_xu_p = p_k_ux.T
-        schur = beliefs._jittered_kernel(rows[self.extra]) - k_ux.T @ p_k_ux
-        y_d = p_k_ux[self.dropped]
-        joint = np.block([[precision[np.ix_(self.dropped, self.dropped)], -y_d], [-y_d.T, -schur]])
+        schur = extra_kernel[self.extra]
+        schur[np.diag_indices_from(schur)] += beliefs.jitter
+        schur -= k_ux.T @ p_k_ux
+        n_dropped = len(self.dropped)
+        joint = np.empty((n_dropped + len(self.extra),) * 2)
+        joint[:n_dropped, :n_dropped] = precision[np.ix_(self.dropped, self.dropped)]
+        np.negative(p_k_ux[self.dropped], out=joint[:n_dropped, n_dropped:])
+        joint[n_dropped:, :n_dropped] = joint[:n_dropped, n_dropped:].T
+        np.negative(schur, out=joint[n_dropped:, n_dropped:])
         self.fold = _masked_inverse(joint[self.index[:, :, None], self.index[:, None, :]], mask)  # (N, w, w): B^-1
+        self.projection = np.concatenate([self.coefficients, p_k_ux.T])
         x_values = np.concatenate(
             [self.coefficients[:, self.dropped], values[:, self.extra] - self.coefficients @ k_ux], axis=1
         )
         own_x_values = np.take_along_axis(x_values, self.index, axis=1)
         self.fold_values = (self.fold @ own_x_values[:, :, None])[:, :, 0]  # (N, w): B^-1 x(y)
 
-    def weights(self, cross: np.ndarray) -> np.ndarray:
-        """(n_U, Q) ``u = P k_U``: the shared rows' weights at the query points whose kernel with the rows is
-        ``cross`` (n, Q)."""
-        return self.precision @ cross[self.shared]
+    def predict(
+        self, cross: np.ndarray, u: np.ndarray | None, scratch: _Scratch
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q), and the shared
+        rows' weights ``u = P k_U`` (n_U, Q) at them.
 
-    def predict(self, cross: np.ndarray, u: np.ndarray | None, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q).
-
-        :param u: their :meth:`weights` if already known (else formed here)
+        :param u: the weights if already known (else formed here)
         :param scratch: where the n_U x Q kernel of the shared rows is written
         """
-        u = self.weights(cross) if u is None else u
         k_u = np.take(cross, self.shared, axis=0, out=scratch.get("k_u", (len(self.shared), cross.shape[1])))
-        mean = self.coefficients @ k_u
-        var = np.repeat(1.0 - np.einsum("uq,uq->q", k_u, u)[None], len(self.active), axis=0)
+        u = self.precision @ k_u if u is None else u
+        n_targets = len(self.active)
+        projected = self.projection @ k_u
+        mean = projected[:n_targets]
+        var = np.repeat(1.0 - np.einsum("uq,uq->q", k_u, u)[None], n_targets, axis=0)
         if self.index.shape[1]:
-            x = np.concatenate([u[self.dropped], cross[self.extra] - self.k_xu_p @ k_u])
+            n_dropped = len(self.dropped)
+            x = np.empty((n_dropped + len(self.extra), cross.shape[1]))
+            np.take(u, self.dropped, axis=0, out=x[:n_dropped])
+            np.subtract(cross[self.extra], projected[n_targets:], out=x[n_dropped:])
             gathered = x[self.index]  # (N, width, Q)
             var += np.einsum("jwq,jwq->jq", gathered, self.fold @ gathered)
             mean -= (self.fold_values[:, None, :] @ gathered)[:, 0]
         mean[~self.active] = 0.0
         var[~self.active] = 1.0
-        return mean, np.clip(var, 0.0, 1.0, out=var)
+        return mean, np.clip(var, 0.0, 1.0, out=var), u
 
 
 class _DenseSolver:
@@ -424,12 +453,11 @@ class _DenseSolver:
         self.coefficients = (self.precision @ beliefs.values[:, :n_rows, None])[:, :, 0]  # (N, n): K_j^-1 y_j
         self.active = np.asarray(member.any(1))
 
-    def weights(self, cross: np.ndarray) -> None:
-        """None: the dense path has no shared weights (the interface of ``_Solver.weights``)."""
-        return None
-
-    def predict(self, cross: np.ndarray, u: np.ndarray | None, scratch: _Scratch) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q).
+    def predict(
+        self, cross: np.ndarray, u: np.ndarray | None, scratch: _Scratch
+    ) -> tuple[np.ndarray, np.ndarray, None]:
+        """Mean and variance (N, Q) at the query points whose kernel with the rows is ``cross`` (n, Q), and None: the
+        dense path has no shared weights.
 
         :param u: unused, and ``scratch`` too (the interface of ``_Solver.predict``)
         """
@@ -438,7 +466,7 @@ class _DenseSolver:
         var = 1.0 - np.einsum("jaq,aq->jq", weighted, cross)
         mean = self.coefficients @ cross
         var[~self.active] = 1.0
-        return mean, np.clip(var, 0.0, 1.0, out=var)
+        return mean, np.clip(var, 0.0, 1.0, out=var), None
 
 
 @dataclass
@@ -459,6 +487,24 @@ class _Append:
     p_cross: np.ndarray
     solver: _Solver | _DenseSolver | None
     change: int = -1
+
+
+def _grown_unshared_kernel(
+    kernel: np.ndarray, new_kernel: np.ndarray, old_shared: np.ndarray, new_unshared: np.ndarray
+) -> np.ndarray:
+    """The kernel between every row and the unshared rows (``TargetBeliefs._unshared_kernel``) after an append.
+
+    :param kernel: (n, h) the one before it
+    :param new_kernel: (n + b, b) every row's kernel with the b appended rows
+    :param old_shared: (n,) which of the rows before it are shared
+    :param new_unshared: (b,) which appended rows are not
+    """
+    n_old, n_unshared = kernel.shape[0], kernel.shape[1]
+    grown = np.empty((len(new_kernel), n_unshared + int(new_unshared.sum())))
+    grown[:n_old, :n_unshared] = kernel
+    grown[n_old:, :n_unshared] = new_kernel[:n_old][~old_shared].T
+    grown[:, n_unshared:] = new_kernel[:, new_unshared]
+    return grown
 
 
 def _padded(owned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

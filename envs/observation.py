@@ -109,14 +109,17 @@ def measurement_rows(reading: SensorReading, detection_position: str) -> Rows:
     n_targets = reading.n_targets
     if reading.n_samples == 0:
         return np.empty((0, 3)), np.empty((n_targets, 0)), np.empty((n_targets, 0), dtype=bool)
-    instants, at_instant = np.unique(reading.times, return_inverse=True)
+    # The samples are in time order, so each instant's are one run of them.
+    instants, starts = np.unique(reading.times, return_index=True)
+    ends = [*starts[1:].tolist(), reading.n_samples]
     blocks = []
-    for i in range(len(instants)):
-        idx = np.flatnonzero(at_instant == i)
-        if len(idx) > 1:
-            _, first = np.unique(reading.xy[idx], axis=0, return_index=True)
-            idx = idx[np.sort(first)]
-        blocks.append(_instant_rows(reading, idx, float(instants[i]), detection_position))
+    for time, start, end in zip(instants.tolist(), starts.tolist(), ends, strict=True):
+        idx = np.arange(start, end)
+        if len(idx) > 1:  # keep the first sample at each position (a pairwise test: a handful of samples)
+            xy = reading.xy[idx]
+            same = (xy[:, None] == xy[None]).all(-1)
+            idx = idx[~np.triu(same, 1).any(0)]
+        blocks.append(_instant_rows(reading, idx, time, detection_position))
     rows, values, member = zip(*blocks, strict=True)
     return np.concatenate(rows), np.concatenate(values, axis=1), np.concatenate(member, axis=1)
 

@@ -20,6 +20,7 @@ import ctypes
 import inspect
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -154,13 +155,28 @@ def explained_variance(run: Run) -> float | None:
     return None if last is None else last[1]
 
 
+def training_seconds(run: Run) -> int:
+    """Wall time of ``run`` so far: the last ``time_elapsed`` SB3 printed in each start of ``train.log``."""
+    log = run.folder / "train.log"
+    if not log.is_file():
+        return 0
+    total = 0
+    for part in log.read_text(errors="replace").split("\n=== ")[1:]:
+        elapsed = re.findall(r"\|\s+time_elapsed\s+\|\s+(\d+)", part)
+        total += int(elapsed[-1]) if elapsed else 0
+    return total
+
+
 def print_status(runs: tuple[Run, ...]) -> None:
-    """One line per run: agent steps, newest model file, last explained variance of the critic."""
+    """One line per run: agent steps, wall time, the critic's last explained variance, the newest model file."""
     for run in runs:
         steps, model_file = newest_model(run)
         variance = explained_variance(run)
         shown = "-" if variance is None else f"{variance:.3f}"
-        print(f"{run.name:30s} {steps:>9d} / {AGENT_STEPS}  explained variance {shown:>6s}  {model_file}")
+        hours = training_seconds(run) / 3600
+        print(
+            f"{run.name:28s} {steps:>9d} / {AGENT_STEPS}  {hours:5.2f} h  explained variance {shown:>6s}  {model_file}"
+        )
 
 
 def manifest_entry(run: Run, model_file: Path) -> dict[str, Any]:

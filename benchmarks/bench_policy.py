@@ -30,7 +30,11 @@ With ``--compare`` it runs only a fourth section instead: the config block that 
 d_model 64) trained for two learn iterations on the training implementation of commit 26f1584 (``Reference*`` below:
 the same hyperparameters and network, computed as they were then) and on today's, alternating for
 ``--compare-rounds`` rounds in one process, with the rollout, update and overall rates of each and the ratio of the
-overall rates (mean over rounds). The load average is printed before each training.
+overall rates (mean over rounds), and of the steady-state rates (last iterations: the reference's first training also
+pays the process's warm-up). The load average is printed before each training. It then checks that both compute
+the same: today's policy and the reference with the same weights on one minibatch of the last rollout (values,
+log-probabilities, entropies and gradients in training, logits and values in the rollout's eval mode), and the
+observations of the reference's and today's vector env over ``AGREEMENT_STEPS`` steps (bit for bit).
 
 The 1-minute load average is printed before and after, to show whether the machine was busy. The default run takes
 about a minute on 2 cores (63 s on 2026-12-17, nothing else running).
@@ -56,6 +60,7 @@ import inspect  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
 from collections import deque  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
@@ -69,6 +74,7 @@ from stable_baselines3.common.buffers import DictRolloutBuffer  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm  # noqa: E402
 from stable_baselines3.common.preprocessing import preprocess_obs  # noqa: E402
+from supersuit.vector import ConcatVecEnv, MarkovVectorEnv  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 from torch import nn  # noqa: E402
 
@@ -104,6 +110,9 @@ TRAIN_SEED = 0
 # The comparison section trains the config block that real runs use, on today's implementation and on the reference.
 COMPARE_BLOCK = "PersistentMonitoringCPU-v0"
 DEFAULT_COMPARE_ROUNDS = 2
+# Vector-env steps over which the reference's and today's observations are compared: past the end of the first
+# episodes (the default budget ends them within about 30 steps), so that automatic resets are among them.
+AGREEMENT_STEPS = 40
 # A vector env of one copy for the decision section's model (its rollout buffer is never filled).
 DECISION_MODEL_N_ENVS = 1
 TORCH_THREADS = 1
@@ -394,7 +403,8 @@ class ReferenceEncoder(SpatioTemporalEncoder):
 
 class ReferencePolicy(CompassPolicy):
     """The policy as it was: every row converted to float32 before the team check, which compared float values,
-    and torch's own Transformer layer (its attention's backward fills zero tensors for the packed projection)."""
+    torch's own Transformer layer (its attention's backward fills zero tensors for the packed projection), and every
+    node embedded through the last spatial layer and the output layer before the heads pick the nodes they read."""
 
     def _build(self, lr_schedule: Any) -> None:
         super()._build(lr_schedule)
@@ -425,7 +435,10 @@ class ReferencePolicy(CompassPolicy):
 
 
 class ReferenceBuffer(TeamDictRolloutBuffer):
-    """The buffer as it was: SB3's copy of the whole buffer into env-major order, then two copies per minibatch."""
+    """The buffer as it was: SB3's ``add`` (two copies of each observation), SB3's copy of the whole buffer into
+    env-major order, then two copies per minibatch."""
+
+    add = DictRolloutBuffer.add
 
     def get(self, batch_size: int | None = None) -> Any:
         n_samples = self.buffer_size * self.n_envs
@@ -453,12 +466,22 @@ class ReferencePPO(CompassPPO):
         return OnPolicyAlgorithm.collect_rollouts(self, env, callback, rollout_buffer, n_rollout_steps)
 
 
+def use_reference_concatenation(vec_env: Any) -> None:
+    """Join the observations of ``vec_env`` (a one-process ``CompassVecEnv``) as SuperSuit does, as it was: each copy
+    and then the vector fill zeroed buffers, iterating over every index's observation."""
+    concat = vec_env.venv
+    concat.concat_obs = types.MethodType(ConcatVecEnv.concat_obs, concat)
+    for copy in concat.vec_envs:
+        copy.concat_obs = types.MethodType(MarkovVectorEnv.concat_obs, copy)
+
+
 def benchmark_block(implementation: str) -> TrainingResult:
     """``TRAIN_ITERATIONS`` learn iterations of ``COMPARE_BLOCK`` (zoo_configs/compass.yml) on ``implementation``."""
     experiment = Experiment.from_config(DEFAULT_CONFIG, COMPARE_BLOCK, seed=TRAIN_SEED)
     config = experiment.hyperparameters
     vec_env = experiment.make_vec_env()
     if implementation == "reference":
+        use_reference_concatenation(vec_env)
         buffer_kwargs = {"team_size": N_AGENTS}  # (CompassPPO sets it for its own buffer class only)
         model: CompassPPO = ReferencePPO(ReferencePolicy, vec_env, seed=TRAIN_SEED, torch_threads=TORCH_THREADS,
                                          rollout_buffer_class=ReferenceBuffer, rollout_buffer_kwargs=buffer_kwargs,
@@ -466,6 +489,72 @@ def benchmark_block(implementation: str) -> TrainingResult:
     else:
         model = CompassPPO(config.policy, vec_env, seed=TRAIN_SEED, torch_threads=TORCH_THREADS, **config.algo_kwargs)
     return timed_learn(model, vec_env)
+
+
+def observation_agreement(steps: int) -> str:
+    """Step two vector envs of ``COMPARE_BLOCK`` alike (random valid moves), one joining observations as SuperSuit
+    does (the reference), and say whether every observation array is equal, dtype and bits, at every step."""
+    experiment = Experiment.from_config(DEFAULT_CONFIG, COMPARE_BLOCK, seed=TRAIN_SEED)
+    envs = [experiment.make_vec_env() for _ in range(2)]
+    use_reference_concatenation(envs[0])
+    rng = np.random.default_rng(TRAIN_SEED)
+    observations = [env.reset() for env in envs]
+    differing: set[str] = set()
+    resets = 0
+    for _ in range(steps):
+        reference, new = observations
+        differing |= {key for key in reference if reference[key].dtype != new[key].dtype
+                      or not np.array_equal(reference[key], new[key])}  # fmt: skip
+        moves = np.array([rng.choice(np.flatnonzero(mask)) for mask in reference["action_mask"]])
+        steps_of_both = [env.step(moves) for env in envs]
+        observations = [observation for observation, *_ in steps_of_both]
+        resets += int(steps_of_both[0][2].sum()) // N_AGENTS
+    for env in envs:
+        env.close()
+    verdict = f"differ in {sorted(differing)}" if differing else "are equal (dtype and bits)"
+    return (f"Observations of the reference's and today's vector env over {steps} steps of random moves "
+            f"({resets} episode ends among them): {verdict}")  # fmt: skip
+
+
+def max_relative_difference(ours: list[torch.Tensor], theirs: list[torch.Tensor]) -> float:
+    """The largest ``|ours - theirs| / |theirs|`` (Frobenius norms) over pairs of tensors."""
+    pairs = zip(ours, theirs, strict=True)
+    return max(float((a - b).norm() / b.norm().clamp(min=torch.finfo(b.dtype).tiny)) for a, b in pairs)
+
+
+def agreement_lines(model: CompassPPO) -> list[str]:
+    """Today's policy against the reference (``ReferencePolicy``) with the same weights, on one minibatch of
+    ``model``'s last rollout: ``evaluate_actions`` (values, log-probabilities, entropies) and the gradients of PPO's
+    loss in training mode, and the rollout's logits and values (eval mode, no gradients)."""
+    policy = model.policy
+    reference = ReferencePolicy(**policy._get_constructor_parameters())
+    reference.load_state_dict(policy.state_dict())
+    samples = next(model.rollout_buffer.get(model.batch_size))
+    actions = samples.actions.long().flatten()
+    valid = samples.observations["action_mask"] > 0
+    outputs = []
+    for network in (policy, reference):
+        network.set_training_mode(True)
+        network.zero_grad()
+        values, log_prob, entropy = network.evaluate_actions(samples.observations, actions)
+        ratio = torch.exp(log_prob - samples.old_log_prob)
+        value_loss = ((samples.returns - values.flatten()) ** 2).mean()
+        loss = -(samples.advantages * ratio).mean() + model.vf_coef * value_loss - model.ent_coef * entropy.mean()
+        loss.backward()
+        gradients = [parameter.grad.clone() for parameter in network.parameters() if parameter.grad is not None]
+        network.set_training_mode(False)
+        with torch.no_grad():
+            logits, rollout_values = network.logits_and_values(samples.observations)
+        outputs.append((values.detach(), log_prob.detach(), entropy.detach(), gradients, logits[valid], rollout_values))
+    ours, theirs = outputs
+    largest = [float((a - b).abs().max()) for a, b in zip(ours[:3] + ours[4:], theirs[:3] + theirs[4:], strict=True)]
+    return [
+        f"Today's policy against the reference, same weights, one minibatch ({len(actions)} rows) of the last rollout, "
+        f"max abs difference: training values {largest[0]:.1e}, log-probabilities {largest[1]:.1e}, entropies "
+        f"{largest[2]:.1e}; rollout (eval, no gradients) logits of the valid moves {largest[3]:.1e}, values "
+        f"{largest[4]:.1e}; gradients of the loss, max relative difference per parameter "
+        f"{max_relative_difference(ours[3], theirs[3]):.1e} ({len(ours[3])} parameters)"
+    ]
 
 
 def comparison_lines(results: dict[str, list[TrainingResult]], loads: dict[str, list[str]]) -> list[str]:
@@ -476,6 +565,7 @@ def comparison_lines(results: dict[str, list[TrainingResult]], loads: dict[str, 
         "|---|---:|---|---:|---:|---:|---:|",
     ]
     overall: dict[str, list[float]] = {}
+    steady: dict[str, list[float]] = {}
     for name, runs in results.items():
         for index, (result, load) in enumerate(zip(runs, loads[name], strict=True)):
             its = result.iterations
@@ -483,6 +573,7 @@ def comparison_lines(results: dict[str, list[TrainingResult]], loads: dict[str, 
             rollout, update = sum(it.rollout_s for it in its), sum(it.update_s for it in its)
             last = its[-1]
             overall.setdefault(name, []).append(steps / (rollout + update))
+            steady.setdefault(name, []).append(last.agent_steps / (last.rollout_s + last.update_s))
             lines.append(
                 f"| {name} | {index + 1} | {load} | {steps / rollout:.0f} | {steps / update:.0f} "
                 f"| {steps / (rollout + update):.0f} | {last.agent_steps / (last.rollout_s + last.update_s):.0f} |"
@@ -490,6 +581,10 @@ def comparison_lines(results: dict[str, list[TrainingResult]], loads: dict[str, 
     reference, new = (float(np.mean(overall[name])) for name in ("reference", "new"))
     lines += ["", f"Overall agent-steps/s, mean over rounds: reference {reference:.0f}, new {new:.0f}, "
               f"ratio {new / reference:.2f}x"]  # fmt: skip
+    # The first training of the process (the reference's first round) also pays the process's warm-up.
+    reference, new = (float(np.mean(steady[name])) for name in ("reference", "new"))
+    lines += [f"Steady state (last iteration of each training), mean over rounds: reference {reference:.0f}, new "
+              f"{new:.0f}, ratio {new / reference:.2f}x"]  # fmt: skip
     return lines
 
 
@@ -589,6 +684,9 @@ def compare(rounds: int) -> None:
     print(f"## Training throughput of {COMPARE_BLOCK}: reference (commit 26f1584) and new implementation")
     print()
     print("\n".join(comparison_lines(results, loads)))
+    print()
+    print("\n".join(agreement_lines(results["new"][-1].model)))
+    print(observation_agreement(AGREEMENT_STEPS))
     print()
     print(f"Load average after (1, 5, 15 min): {load_average()}; whole comparison {time.perf_counter() - start:.0f} s")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Generator
 
 import numpy as np
+import torch
 from stable_baselines3.common.buffers import DictRolloutBuffer
 from stable_baselines3.common.type_aliases import DictRolloutBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
@@ -28,6 +29,28 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
         super().__init__(*args, **kwargs)
         if self.n_envs % team_size:
             raise ValueError(f"n_envs ({self.n_envs}) must be a multiple of team_size ({team_size})")
+
+    def add(  # type: ignore[override]
+        self,
+        obs: dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        episode_start: np.ndarray,
+        value: torch.Tensor,
+        log_prob: torch.Tensor,
+    ) -> None:
+        """SB3's ``add``, with each observation copied once, into the buffer (SB3 copies it first with ``np.array``:
+        megabytes of node tensors per step)."""
+        for key, stored in self.observations.items():
+            stored[self.pos] = np.reshape(obs[key], stored.shape[1:])  # (a Discrete space's (n_envs,) too, as SB3's)
+        self.actions[self.pos] = action.reshape((self.n_envs, self.action_dim))
+        self.rewards[self.pos] = reward
+        self.episode_starts[self.pos] = episode_start
+        self.values[self.pos] = value.cpu().numpy().flatten()
+        self.log_probs[self.pos] = log_prob.reshape(-1).cpu().numpy()
+        self.pos += 1
+        if self.pos == self.buffer_size:
+            self.full = True
 
     def get(self, batch_size: int | None = None) -> Generator[DictRolloutBufferSamples, None, None]:  # type: ignore[override]
         assert self.full, "the buffer is read only once it is full"

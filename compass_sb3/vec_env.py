@@ -17,6 +17,8 @@ fixes what SuperSuit 3.11's own ``concat_vec_envs_v1`` + ``SB3VecEnvWrapper`` ge
   last step's infos (SuperSuit merges them, so that a key both share, such as ``metrics``, showed the new episode).
 - **worker processes at exit**: SuperSuit's workers are not daemons, so a script that ends (or crashes) without
   ``close()`` hung at exit while ``multiprocessing`` waited for them; the env copies still open are closed first.
+- **observations joined in one copy** per key at each level (SuperSuit fills zeroed buffers, iterating over every
+  index's observation): the same arrays, bit for bit.
 - **render_mode** and ``get_attr``/``set_attr``/``env_method``: answered here (in one process they reach the
   PettingZoo env of each index; across processes only ``render_mode`` can be answered).
 
@@ -33,6 +35,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 from supersuit.vector import ConcatVecEnv, MarkovVectorEnv, ProcConcatVec
@@ -115,6 +118,18 @@ class _SeededMarkovVectorEnv(MarkovVectorEnv):
         self._stepping = False
         self._auto_reset_infos: list[dict] | None = None
 
+    def concat_obs(self, obs_dict):
+        """The agents' observations stacked per key, as SuperSuit stacks them, in one copy (SuperSuit first fills a
+        zeroed buffer, iterating element by element)."""
+        keys = array_keys(self.observation_space)
+        if keys is None:
+            return super().concat_obs(obs_dict)
+        missing = [agent for agent in self.par_env.possible_agents if agent not in obs_dict]
+        if missing:  # SuperSuit's check (agents may not leave an episode early)
+            raise AssertionError(f"environment has agent death ({missing} missing), which SuperSuit does not allow")
+        items = [obs_dict[agent] for agent in self.par_env.possible_agents]
+        return {key: np.stack([item[key] for item in items], dtype=dtype) for key, dtype in keys.items()}
+
     def reset(self, seed: int | None = None, options: dict | None = None):
         observations, infos = super().reset(seed=None if seed is None else seed + self.seed_offset, options=options)
         if self._stepping:  # the automatic reset inside step(): keep its infos apart from the step's
@@ -132,6 +147,29 @@ class _SeededMarkovVectorEnv(MarkovVectorEnv):
                 info[AUTO_RESET_INFO_KEY] = reset_info
             self._auto_reset_infos = None
         return observations, rewards, terminations, truncations, infos
+
+
+def array_keys(space: spaces.Space) -> dict[str, np.dtype] | None:
+    """The keys and dtypes of a Dict space of arrays (Box spaces only), or None for any other space."""
+    if not isinstance(space, spaces.Dict):
+        return None
+    dtypes: dict[str, np.dtype] = {}
+    for key, sub in space.spaces.items():
+        if not isinstance(sub, spaces.Box) or sub.dtype is None:
+            return None
+        dtypes[key] = sub.dtype
+    return dtypes
+
+
+class _ConcatCopies(ConcatVecEnv):
+    """SuperSuit's ``ConcatVecEnv`` whose observations are joined per key in one copy (SuperSuit fills a zeroed
+    buffer, iterating over every index's observation)."""
+
+    def concat_obs(self, observations):
+        keys = array_keys(self.observation_space)
+        if keys is None:
+            return super().concat_obs(observations)
+        return {key: np.concatenate([obs[key] for obs in observations], dtype=dtype) for key, dtype in keys.items()}
 
 
 class _CopyFactory:
@@ -157,7 +195,7 @@ class _ChunkFactory:
         self.copy_factories = copy_factories
 
     def __call__(self) -> ConcatVecEnv:
-        return ConcatVecEnv(self.copy_factories)
+        return _ConcatCopies(self.copy_factories)
 
 
 class CompassVecEnv(NextResetSettings, VecEnv):
@@ -181,7 +219,7 @@ class CompassVecEnv(NextResetSettings, VecEnv):
         probe.close()
 
         if self.num_cpus <= 1:
-            self.venv = ConcatVecEnv([_CopyFactory(fn, 0, single_thread=False) for fn in env_fns])
+            self.venv = _ConcatCopies([_CopyFactory(fn, 0, single_thread=False) for fn in env_fns])
             self._process_starts = None
         else:
             chunks = np.array_split(np.arange(self.n_env_copies), self.num_cpus)

@@ -18,7 +18,9 @@ FLOAT16_TINY = np.float32(2.0**-14)
 def to_dtype(array: np.ndarray, dtype: type) -> np.ndarray:
     """``array`` cast to ``dtype``, with float16 subnormals flushed to zero."""
     if dtype is np.float16:
-        array = np.where(np.abs(array) < FLOAT16_TINY, np.float32(0.0), array.astype(np.float32, copy=False))
+        small = np.abs(array) < FLOAT16_TINY
+        array = array.astype(np.float32)  # a copy, flushed in place
+        array[small] = 0.0
     return array.astype(dtype)
 
 

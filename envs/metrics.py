@@ -31,7 +31,21 @@ def metric_grid(size: int = GRID_SIZE) -> np.ndarray:
 
 def ground_truth(grid: np.ndarray, target_positions: np.ndarray) -> np.ndarray:
     """(N, G) Gaussian bumps of peak 1 at the true target positions."""
-    sq_dist = ((grid[None] - target_positions[:, None]) ** 2).sum(-1)
+    return _bumps(_sq_dist(target_positions, grid))
+
+
+def _sq_dist(points: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """(N, G) squared distances between ``points`` (N, 2) and the cells ``grid`` (G, 2), in two outer differences
+    (a sum over the last axis of an (N, G, 2) temporary costs several times more, for the same bits)."""
+    sq = np.subtract.outer(points[:, 0], grid[:, 0])
+    sq *= sq
+    dy = np.subtract.outer(points[:, 1], grid[:, 1])
+    dy *= dy
+    sq += dy
+    return sq
+
+
+def _bumps(sq_dist: np.ndarray) -> np.ndarray:
     return np.exp(-sq_dist / (2 * GROUND_TRUTH_SIGMA**2))
 
 
@@ -44,9 +58,11 @@ def _normalise(weights: np.ndarray) -> np.ndarray:
 def jensen_shannon(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Jensen-Shannon divergence (natural log) between distributions along the last axis, in [0, ln 2]."""
     m = 0.5 * (p + q)
+    safe_m = np.where(m > 0, m, 1.0)
 
     def kl(a: np.ndarray) -> np.ndarray:
-        return np.where(a > 0, a * np.log(np.where(a > 0, a, 1.0) / np.where(m > 0, m, 1.0)), 0.0).sum(-1)
+        positive = a > 0
+        return np.where(positive, a * np.log(np.where(positive, a, 1.0) / safe_m), 0.0).sum(-1)
 
     return 0.5 * kl(p) + 0.5 * kl(q)
 
@@ -61,8 +77,9 @@ def belief_metrics(
     :param mean: (N, G) GP mean on the grid
     :param std: (N, G) GP standard deviation on the grid
     """
-    truth = ground_truth(grid, target_positions)
-    near = ((grid[None] - target_positions[:, None]) ** 2).sum(-1) <= UNCERTAINTY_RADIUS**2
+    sq_dist = _sq_dist(target_positions, grid)
+    truth = _bumps(sq_dist)
+    near = sq_dist <= UNCERTAINTY_RADIUS**2
     unc = (std * near).sum(-1) / np.maximum(near.sum(-1), 1)
     jsd = jensen_shannon(_normalise(truth), _normalise(np.clip(mean, 0.0, None)))
     rmse = np.sqrt(((mean - truth) ** 2).mean(-1))

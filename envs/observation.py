@@ -83,8 +83,9 @@ def merge_readings(parts: Sequence[tuple[int, int, SensorReading]]) -> SensorRea
     if not parts:
         raise ValueError("merge_readings needs at least one reading")
     readings = [reading for _, _, reading in parts]
-    agents = np.concatenate([np.full(r.n_samples, m) for m, _, r in parts])
-    nodes = np.concatenate([np.full(r.n_samples, node) for _, node, r in parts])
+    counts = [reading.n_samples for reading in readings]
+    agents = np.repeat([m for m, _, _ in parts], counts)
+    nodes = np.repeat([node for _, node, _ in parts], counts)
     times = np.concatenate([r.times for r in readings])
     order = np.lexsort((agents, nodes, times))
     return SensorReading(
@@ -107,40 +108,48 @@ def measurement_rows(reading: SensorReading, detection_position: str) -> Rows:
     :param detection_position: "target" or "agent" (the env keyword)
     """
     n_targets = reading.n_targets
-    if reading.n_samples == 0:
+    xy, times, detected, target_xy = reading.xy, reading.times, reading.detected, reading.target_xy
+    if len(times) > 1:  # keep the first sample at each place and time (a stable sort brings equal ones together)
+        order = np.lexsort((xy[:, 1], xy[:, 0], times))
+        ordered_xy, ordered_times = xy[order], times[order]
+        repeated = (ordered_times[1:] == ordered_times[:-1]) & (ordered_xy[1:] == ordered_xy[:-1]).all(1)
+        if repeated.any():
+            keep = np.ones(len(times), dtype=bool)
+            keep[order[1:][repeated]] = False
+            xy, times, detected, target_xy = xy[keep], times[keep], detected[keep], target_xy[keep]
+    n_samples = len(times)
+    if detection_position == "agent":
+        rows = np.empty((n_samples, 3))
+        rows[:, :2], rows[:, 2] = xy, times
+        values = detected.T.astype(float)
+        return rows, values, np.ones_like(values, dtype=bool)
+    if n_samples == 0:
         return np.empty((0, 3)), np.empty((n_targets, 0)), np.empty((n_targets, 0), dtype=bool)
     # The samples are in time order, so each instant's are one run of them.
-    instants, starts = np.unique(reading.times, return_index=True)
-    ends = [*starts[1:].tolist(), reading.n_samples]
-    blocks = []
-    for time, start, end in zip(instants.tolist(), starts.tolist(), ends, strict=True):
-        idx = np.arange(start, end)
-        if len(idx) > 1:  # keep the first sample at each position (a pairwise test: a handful of samples)
-            xy = reading.xy[idx]
-            same = (xy[:, None] == xy[None]).all(-1)
-            idx = idx[~np.triu(same, 1).any(0)]
-        blocks.append(_instant_rows(reading, idx, time, detection_position))
-    rows, values, member = zip(*blocks, strict=True)
-    return np.concatenate(rows), np.concatenate(values, axis=1), np.concatenate(member, axis=1)
-
-
-def _instant_rows(reading: SensorReading, idx: np.ndarray, time: float, detection_position: str) -> Rows:
-    """GP rows, values and membership of the samples ``idx`` (distinct positions) of one instant ``time``."""
-    node_xy, node_detected = reading.xy[idx], reading.detected[idx]
-    n_nodes, n_targets = node_detected.shape
-    stamps = np.full((n_nodes, 1), time)
-    if detection_position == "agent":
-        values = node_detected.T.astype(float)
-        return np.hstack([node_xy, stamps]), values, np.ones_like(values, dtype=bool)
-    seen = np.flatnonzero(node_detected.any(0))
-    first = node_detected[:, seen].argmax(0)  # the first sample that detects each seen target
-    hit_rows = np.hstack([reading.target_xy[idx[first], seen], np.full((len(seen), 1), time)])
-    rows = np.vstack([np.hstack([node_xy, stamps]), hit_rows])
+    new_instant = np.empty(n_samples, dtype=bool)
+    new_instant[0] = True
+    np.not_equal(times[1:], times[:-1], out=new_instant[1:])
+    starts = np.flatnonzero(new_instant)
+    # Per instant and target, the first sample that detects it (n_samples where none does); the detection rows of an
+    # instant follow its miss rows, by target.
+    first = np.minimum.reduceat(np.where(detected, np.arange(n_samples)[:, None], n_samples), starts, axis=0)
+    hit_instant, hit_target = np.nonzero(first < n_samples)
+    hit_sample = first[hit_instant, hit_target]
+    if len(starts) == 1:
+        miss_at: slice | np.ndarray = slice(0, n_samples)
+    else:
+        hits_before = np.searchsorted(hit_instant, np.arange(len(starts)))  # detection rows of earlier instants
+        miss_at = np.arange(n_samples) + hits_before[np.cumsum(new_instant) - 1]
+    ends = np.append(starts[1:], n_samples)
+    hit_at = ends[hit_instant] + np.arange(len(hit_target))
+    rows = np.empty((n_samples + len(hit_target), 3))
+    rows[miss_at, :2], rows[miss_at, 2] = xy, times
+    rows[hit_at, :2], rows[hit_at, 2] = target_xy[hit_sample, hit_target], times[hit_sample]
     member = np.zeros((n_targets, len(rows)), dtype=bool)
-    member[:, :n_nodes] = ~node_detected.T
-    member[seen, n_nodes + np.arange(len(seen))] = True
+    member[:, miss_at] = ~detected.T
+    member[hit_target, hit_at] = True
     values = np.zeros(member.shape)
-    values[seen, n_nodes + np.arange(len(seen))] = 1.0
+    values[hit_target, hit_at] = 1.0
     return rows, values, member
 
 

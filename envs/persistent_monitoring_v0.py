@@ -554,9 +554,11 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         # An agent's observation is redundant where the belief is already certain; an agent that ends on the node of
         # an earlier agent of the same step observes nothing new at all and pays the full penalty.
         redundancy = 1.0 - var_before[:, destinations].mean(0)
-        _, first = np.unique(destinations, return_index=True)
-        shared = np.ones(self.n_agents, dtype=bool)
-        shared[first] = False
+        shared = np.zeros(self.n_agents, dtype=bool)
+        ended_on: set[int] = set()
+        for m, node in enumerate(destinations.tolist()):
+            shared[m] = node in ended_on
+            ended_on.add(node)
         coverage_penalty = float(np.where(shared, 1.0, redundancy).mean())
         path_penalty = float(move_lengths.sum())
         w_info, w_cov, w_path = self.reward_weights
@@ -669,13 +671,16 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
 
     def _validated_move(self, agent: str, action: Any) -> int:
         """``action`` of the live ``agent`` as an int; ``ValueError`` unless its ``action_mask`` allows that move."""
-        try:
-            array = np.asarray(action)
-        except ValueError:  # a ragged sequence
-            array = np.asarray(None)
-        if array.size != 1 or array.dtype.kind not in "iu":
-            raise ValueError(f"action of {agent} must be one integer, got {action!r}")
-        a = int(array.reshape(()))
+        if type(action) is int or isinstance(action, np.integer):  # the common case, without an array
+            a = int(action)
+        else:
+            try:
+                array = np.asarray(action)
+            except ValueError:  # a ragged sequence
+                array = np.asarray(None)
+            if array.size != 1 or array.dtype.kind not in "iu":
+                raise ValueError(f"action of {agent} must be one integer, got {action!r}")
+            a = int(array.reshape(()))
         if not 0 <= a < self.n_actions:
             raise ValueError(f"action of {agent} must be an integer in [0, {self.n_actions - 1}], got {a}")
         node = self.agent_nodes[self.possible_agents.index(agent)]
@@ -704,19 +709,32 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
         if len(times) == 0:  # no agent reached its next sample point in this step
             self._readings = [SensorReading.empty(self.n_targets) for _ in range(self.n_agents)]
             return
-        instants, at_instant = np.unique(times, return_inverse=True)
-        sample_target_xy = np.stack([self.routes.positions(t) for t in instants])[at_instant]  # (S, N, 2)
-        detected = np.linalg.norm(xy[:, None] - sample_target_xy, axis=-1) <= self.sensing_radius  # (S, N)
+        if times[0] == times[-1] and (times == times[0]).all():  # one instant (sampling "step_end", often "clock")
+            sample_target_xy = self.routes.positions(float(times[0]))[None]  # (1, N, 2)
+        else:
+            instants, at_instant = np.unique(times, return_inverse=True)
+            sample_target_xy = np.stack([self.routes.positions(t) for t in instants.tolist()])[at_instant]  # (S, N, 2)
+        offset = xy[:, None] - sample_target_xy
+        detected = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2) <= self.sensing_radius  # (S, N)
         # A visit is an instant at which some sample detects the target (at most one per instant).
-        seen_at = np.zeros((len(instants), self.n_targets), dtype=bool)
-        np.logical_or.at(seen_at, at_instant, detected)
-        self.visits += seen_at.sum(0)
+        if len(sample_target_xy) == 1:
+            self.visits += detected.any(0)
+        else:
+            seen_at = np.zeros((len(instants), self.n_targets), dtype=bool)
+            sample, target = np.nonzero(detected)
+            seen_at[at_instant[sample], target] = True
+            self.visits += seen_at.sum(0)
         fixes = np.where(detected[:, :, None], sample_target_xy, 0.0)  # a sensor fixes only what it detects
-        self._readings = []
-        for m in range(self.n_agents):
-            own = owner == m
-            self._readings.append(SensorReading(xy[own], times[own], detected[own], fixes[own]))
-        team = merge_readings([(m, int(self.agent_nodes[m]), r) for m, r in enumerate(self._readings)])
+        if (np.diff(owner) < 0).any():  # sampling "clock" interleaves the agents: one run per agent (stable sort)
+            by_agent = np.argsort(owner, kind="stable")
+            owner, xy, times, detected, fixes = (a[by_agent] for a in (owner, xy, times, detected, fixes))
+        bounds = np.searchsorted(owner, np.arange(self.n_agents + 1)).tolist()
+        self._readings = [
+            SensorReading(xy[a:b], times[a:b], detected[a:b], fixes[a:b])
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
+        nodes = self.agent_nodes.tolist()
+        team = merge_readings([(m, nodes[m], r) for m, r in enumerate(self._readings)])
         record_reading(self._belief, team, self.detection_position)
         for belief, reading in zip(self._agent_beliefs, self._readings, strict=False):
             record_reading(belief, reading, self.detection_position)

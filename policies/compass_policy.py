@@ -4,7 +4,8 @@ The actor reads only what an agent observes on board (the node history of its be
 and moves); the critic also reads the env's centralized ``state``, which the actor never sees. Observations of the M
 agents of one team decision share their node tensors, so the encoder runs once for them: whenever a batch holds
 such groups (consecutive rows, as the vector env and ``CompassPPO``'s minibatches lay them out) and they really
-are equal, the group is encoded once and its agents read the same node embeddings.
+are equal, the group is encoded once and its agents read the same node embeddings. The heads read only each agent's
+node and its neighbours, so the encoder's last spatial layer and its output layer run on those nodes alone.
 """
 
 from __future__ import annotations
@@ -219,10 +220,15 @@ class CompassPolicy(ActorCriticPolicy):
         self, network: CompassNetwork, obs: dict[str, torch.Tensor], with_values: bool
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         group = self.team_groups(obs)
+        # The nodes each agent's heads read, its own and its neighbours, as one row of node indices per team.
+        read = torch.cat([obs["agent_node"], obs["neighbors"]], dim=1).long()  # (B, 1 + A)
+        batch, width = read.shape
         # The first agent of each group, in the observation's dtypes: the encoder converts what it reads.
-        nodes = network.encoder({key: obs[key][::group] for key in TEAM_KEYS})
-        values = network.critic(nodes, obs, group) if with_values else None
-        return network.actor(nodes, obs, group), values
+        team_obs = {key: obs[key][::group] for key in TEAM_KEYS}
+        nodes = network.encoder(team_obs, at=read.reshape(batch // group, group * width)).reshape(batch, width, -1)
+        here, neighbours = nodes[:, :1], nodes[:, 1:]
+        values = network.critic.value(here, obs) if with_values else None
+        return network.actor.logits(here, neighbours, obs), values
 
     # The overloads tell callers that the values are there unless they ask for none.
     @overload

@@ -74,6 +74,30 @@ class InputProjection(nn.Module):
         return hidden, node_term, flags
 
 
+class _SlotScores(torch.autograd.Function):
+    """``bmm(slots, reads.transpose(1, 2))`` with a backward that forms the gradient of ``reads`` as (rows, heads, d):
+    autograd's own forms that of the transposed view, (rows, d, heads), a product several times slower (measured)."""
+
+    @staticmethod
+    def forward(ctx: torch.autograd.function.FunctionCtx, slots: torch.Tensor, reads: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(slots, reads)
+        return torch.bmm(slots, reads.transpose(1, 2))
+
+    @staticmethod
+    def backward(ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        slots, reads = ctx.saved_tensors  # type: ignore[attr-defined]  # (saved by forward)
+        return torch.bmm(grad, reads), torch.bmm(grad.transpose(1, 2), slots)
+
+
+def slot_scores(slots: torch.Tensor, reads: torch.Tensor) -> torch.Tensor:
+    """(rows, H', d) slots and (rows, heads, d) reads to their products (rows, H', heads).
+
+    Without gradients (acting, export) it is the plain product."""
+    if torch.is_grad_enabled() and (slots.requires_grad or reads.requires_grad):
+        return cast(torch.Tensor, _SlotScores.apply(slots, reads))
+    return torch.bmm(slots, reads.transpose(1, 2))
+
+
 class TemporalEncoder(nn.Module):
     """Attention of each node's newest pooled step (query) over its pooled history (keys and values).
 
@@ -146,7 +170,7 @@ class TemporalEncoder(nn.Module):
         value_map = torch.matmul(w_value, second.weight)
         slots = hidden.reshape(rows, n_slots, d_model)
         reads = torch.matmul(query.transpose(0, 1), key_map).transpose(0, 1)  # (rows, heads, d)
-        scores = torch.bmm(slots, reads.transpose(1, 2))  # (rows, H', heads)
+        scores = slot_scores(slots, reads)  # (rows, H', heads)
         if flags is not None and presence is not None:
             presence_key = torch.matmul(w_key, presence)  # (heads, head_dim)
             scores = scores + flags.reshape(rows, n_slots, 1) * (query * presence_key).sum(-1).unsqueeze(1)
@@ -234,6 +258,37 @@ class NodeAttentionLayer(nn.TransformerEncoderLayer):
         fused = F.scaled_dot_product_attention(query, key, value, attn_mask=additive)
         return attention.out_proj(fused.transpose(1, 2).reshape(batch, n_nodes, d_model))
 
+    def forward_at(self, x: torch.Tensor, index: torch.Tensor, blocked: torch.Tensor | None = None) -> torch.Tensor:
+        """The layer's output ``forward(x)`` at the rows ``index`` (B, J) of ``x`` (B, K, d) only, as (B, J, d).
+
+        Every row of ``x`` is still read as a key and a value, but the queries, the attention's output, the
+        feed-forward block and the norms run on J rows instead of K: the actor and critic read a few nodes. The same
+        function as ``forward`` (post-norm, no dropout, as ``SpatioTemporalEncoder`` builds the layer) up to float32
+        rounding.
+
+        :param x: (B, K, d) node embeddings
+        :param index: (B, J) node indices (repeats allowed)
+        :param blocked: None, or ``neighbour_attention_mask``'s (B * heads, K, K) mask (True blocks)
+        """
+        attention = self.self_attn
+        batch, n_nodes, d_model = x.shape
+        width = index.shape[1]
+        n_heads = attention.num_heads
+        head_dim = d_model // n_heads
+        rows = x.gather(1, index.unsqueeze(-1).expand(-1, -1, d_model))
+        w_query, w_key_value = attention.in_proj_weight.split([d_model, 2 * d_model])
+        b_query, b_key_value = attention.in_proj_bias.split([d_model, 2 * d_model])
+        query = F.linear(rows, w_query, b_query).view(batch, width, n_heads, head_dim).transpose(1, 2)
+        key_value = F.linear(x, w_key_value, b_key_value).view(batch, n_nodes, 2, n_heads, head_dim)
+        key, value = key_value.permute(2, 0, 3, 1, 4).unbind()
+        allowed = None
+        if blocked is not None:  # the rows of the queries kept, as SDPA's boolean mask (True takes part)
+            by_head = blocked.view(batch, n_heads, n_nodes, n_nodes)
+            allowed = ~by_head.gather(2, index[:, None, :, None].expand(-1, n_heads, -1, n_nodes))
+        fused = F.scaled_dot_product_attention(query, key, value, attn_mask=allowed)
+        rows = self.norm1(rows + attention.out_proj(fused.transpose(1, 2).reshape(batch, width, d_model)))
+        return self.norm2(rows + self._ff_block(rows))
+
 
 class SpatioTemporalEncoder(nn.Module):
     """Node embeddings ``e_final`` of one observation (paper Fig. 2: input projection, temporal, spatial encoders).
@@ -280,9 +335,14 @@ class SpatioTemporalEncoder(nn.Module):
             self.spatial = NeighbourMeanPooling(d_model, n_layers)
         self.output = nn.Linear(d_model + int(nearest_agent_distance), d_model)
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forward(self, obs: dict[str, torch.Tensor], at: torch.Tensor | None = None) -> torch.Tensor:
         """Observation tensors (batch first, in the observation's dtypes or as SB3 preprocesses them) to (B, K, d)
-        node embeddings; each feature is converted to float32 where it is read."""
+        node embeddings; each feature is converted to float32 where it is read.
+
+        With ``at`` (B, J) node indices, only the embeddings of those nodes, (B, J, d): the same values up to float32
+        rounding, in less arithmetic, as the last spatial layer and the output layer then run on J rows (the actor
+        and critic read the agent's node and its neighbours, a third of the nodes at the paper's setting).
+        """
         node_graph = obs["node_graph"]
         coordinates = node_graph[..., :2]
         laplacian = node_graph[..., 2 : 2 + LAPLACIAN_ENCODING_DIM].float()
@@ -297,11 +357,22 @@ class SpatioTemporalEncoder(nn.Module):
             nodes = nodes + self.presence_embedding(present_now)
         if isinstance(self.spatial, NeighbourMeanPooling):
             nodes = self.spatial(nodes, obs["graph_neighbors"].long())
-        elif self.spatial_attention_scope == "neighbours":
-            nodes = self.spatial(nodes, mask=neighbour_attention_mask(obs["graph_neighbors"].long(), self.n_heads))
+            if at is not None:
+                nodes = gather_nodes(nodes, at)
         else:
-            nodes = self.spatial(nodes)
+            blocked = None
+            if self.spatial_attention_scope == "neighbours":
+                blocked = neighbour_attention_mask(obs["graph_neighbors"].long(), self.n_heads)
+            if at is None:
+                nodes = self.spatial(nodes, mask=blocked)
+            else:
+                *first_layers, last_layer = cast(list[NodeAttentionLayer], self.spatial.layers)
+                for layer in first_layers:
+                    nodes = layer(nodes, src_mask=blocked)
+                nodes = last_layer.forward_at(nodes, at, blocked)
         if self.nearest_agent_distance:
+            if at is not None:
+                nearest_agent = gather_nodes(nearest_agent, at)
             nodes = torch.cat([nodes, nearest_agent], dim=-1)
         return self.output(nodes)
 
@@ -334,11 +405,14 @@ class NeighbourAttentionActor(nn.Module):
 
     def forward(self, nodes: torch.Tensor, obs: dict[str, torch.Tensor], group: int = 1) -> torch.Tensor:
         """(B, A) logits, ``MASKED_LOGIT`` on the moves the action mask forbids (``group``: see ``gather_nodes``)."""
-        here = gather_nodes(nodes, obs["agent_node"], group)  # (B, 1, d)
+        here = gather_nodes(nodes, obs["agent_node"], group)
+        return self.logits(here, gather_nodes(nodes, obs["neighbors"], group), obs)
+
+    def logits(self, here: torch.Tensor, neighbours: torch.Tensor, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``forward`` from the embeddings of the agent's node (B, 1, d) and of its neighbours (B, A, d)."""
         if self.agent_embedding is not None:
             agent_index = obs["agent_id"].long().reshape(-1) % self.agent_embedding.num_embeddings
             here = here + self.agent_embedding(agent_index).unsqueeze(1)
-        neighbours = gather_nodes(nodes, obs["neighbors"], group)  # (B, A, d)
         scores = (self.query(here) * self.key(neighbours)).sum(-1) * self.scale
         logits = LOGIT_CLIP * torch.tanh(scores)
         return logits.masked_fill(obs["action_mask"] < 0.5, MASKED_LOGIT)
@@ -359,7 +433,11 @@ class ValueHead(nn.Module):
 
     def forward(self, nodes: torch.Tensor, obs: dict[str, torch.Tensor], group: int = 1) -> torch.Tensor:
         """(B, 1) values (``group``: see ``gather_nodes``)."""
-        features = gather_nodes(nodes, obs["agent_node"], group).squeeze(1)
+        return self.value(gather_nodes(nodes, obs["agent_node"], group), obs)
+
+    def value(self, here: torch.Tensor, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``forward`` from the embedding of the agent's node (B, 1, d)."""
+        features = here.squeeze(1)
         if self.state_projection is not None:
             features = torch.cat([features, torch.relu(self.state_projection(obs["state"]))], dim=-1)
         return self.mlp(features)

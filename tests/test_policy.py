@@ -9,7 +9,7 @@ from stable_baselines3.common.utils import obs_as_tensor
 from compass_sb3 import make_vec_env
 from compass_sb3.policies import CompassPolicy
 from compass_sb3.policies.compass_policy import TEAM_KEYS
-from compass_sb3.policies.networks import neighbour_attention_mask
+from compass_sb3.policies.networks import gather_nodes, neighbour_attention_mask
 
 SMALL = dict(n_nodes=30, k_neighbors=6, n_agents=3, n_targets=2, budget=6)
 TINY_NET = dict(d_model=32, n_heads=2)
@@ -304,3 +304,33 @@ def test_node_attention_layer_trains_as_torchs_transformer_layer(vec_env, batch,
     torch.testing.assert_close(grads[0][0], grads[1][0], rtol=1e-6, atol=1e-6)
     for ours, theirs in zip(grads[0][1], grads[1][1], strict=True):
         torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"spatial_attention_scope": "neighbours"}, {"n_layers": 2}, {"spatial_attention": False},
+     {"presence": False, "nearest_agent_distance": False}],
+)  # fmt: skip
+def test_embeddings_of_chosen_nodes_equal_the_full_encoders_at_those_nodes(vec_env, batch, kwargs):
+    """``encoder(obs, at)`` (the last spatial layer and the output layer on the chosen rows only) gives what the full
+    encoder gives at those nodes, with the same gradients, repeated nodes included."""
+    policy = make_policy(vec_env, **kwargs)
+    encoder = policy.networks[0].encoder
+    team = {key: batch[key][:: SMALL["n_agents"]] for key in TEAM_KEYS}
+    # each team's agents' own nodes and neighbours, as the policy reads them (the padding repeats nodes)
+    at = torch.cat([batch["agent_node"], batch["neighbors"]], dim=1).long().reshape(len(team["node_graph"]), -1)
+    weights = torch.linspace(-1, 1, at.numel() * TINY_NET["d_model"]).reshape(*at.shape, -1)
+    results = []
+    for chosen in (True, False):
+        policy.zero_grad()
+        nodes = encoder(team, at=at) if chosen else gather_nodes(encoder(team), at)
+        (nodes * weights).sum().backward()
+        results.append((nodes.detach(), [p.grad.clone() for p in encoder.parameters() if p.grad is not None]))
+    (chosen_nodes, chosen_grads), (full_nodes, full_grads) = results
+    torch.testing.assert_close(chosen_nodes, full_nodes, rtol=1e-5, atol=1e-6)
+    assert len(chosen_grads) == len(full_grads) > 0
+    for chosen_grad, full_grad in zip(chosen_grads, full_grads, strict=True):
+        torch.testing.assert_close(chosen_grad, full_grad, rtol=1e-4, atol=1e-5)
+    with torch.no_grad():  # inference: the full encoder takes torch's fused Transformer layer there
+        policy.eval()
+        torch.testing.assert_close(encoder(team, at=at), gather_nodes(encoder(team), at), rtol=1e-5, atol=1e-6)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.buffers import DictRolloutBuffer
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -89,6 +90,33 @@ def test_rollouts_bootstrap_truncated_episodes_as_sb3_does():
     assert not np.array_equal(ours.rewards, sb3.rewards * 0)
     np.testing.assert_allclose(ours.rewards, sb3.rewards, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(ours.returns, sb3.returns, rtol=1e-5, atol=1e-6)
+
+
+def test_the_buffer_stores_what_sb3s_buffer_stores():
+    vec_env = make_vec_env(2, SMALL, seed=0)
+    n_steps = 4
+    spaces = (vec_env.observation_space, vec_env.action_space)
+    buffers = [
+        TeamDictRolloutBuffer(n_steps, *spaces, n_envs=vec_env.num_envs, team_size=SMALL["n_agents"]),
+        DictRolloutBuffer(n_steps, *spaces, n_envs=vec_env.num_envs),
+    ]
+    rng = np.random.default_rng(0)
+    obs = vec_env.reset()
+    for step in range(n_steps):
+        actions = np.array([rng.choice(np.flatnonzero(mask)) for mask in obs["action_mask"]])
+        next_obs, rewards, dones, _ = vec_env.step(actions)
+        values, log_probs = torch.randn(vec_env.num_envs, 1), torch.randn(vec_env.num_envs)
+        for buffer in buffers:
+            buffer.add(obs, actions.reshape(-1, 1), rewards, np.full(vec_env.num_envs, step == 0), values, log_probs)
+        obs = next_obs
+    vec_env.close()
+    ours, sb3 = buffers
+    assert ours.full and sb3.full
+    for key, stored in sb3.observations.items():
+        assert ours.observations[key].dtype == stored.dtype
+        np.testing.assert_array_equal(ours.observations[key], stored)
+    for name in ("actions", "rewards", "episode_starts", "values", "log_probs"):
+        np.testing.assert_array_equal(getattr(ours, name), getattr(sb3, name))
 
 
 def test_minibatch_samples_are_the_buffers_rows():

@@ -275,6 +275,7 @@ class OnboardEpisode:
     :param actions: every step's actions
     :param messages: messages sent to a teammate (M - 1 per robot per step)
     :param dropped: of those, the ones lost
+    :param broadcast_bytes: the size of every message broadcast (one per robot per step, after the reset too)
     """
 
     episode_metrics: dict[str, float] = field(default_factory=dict)
@@ -282,6 +283,7 @@ class OnboardEpisode:
     actions: list[dict[str, int]] = field(default_factory=list)
     messages: int = 0
     dropped: int = 0
+    broadcast_bytes: list[int] = field(default_factory=list)
 
     def agent_mean(self, metric: str) -> float:
         """``metric`` of the agents' own beliefs, averaged over the agents."""
@@ -324,6 +326,7 @@ def play_onboard_episode(
             agent.measure(env.steps, env.time, int(observations[name]["agent_node"][0]), readings[name]).encode()
             for agent, name in zip(agents, env.possible_agents, strict=True)
         ]
+        episode.broadcast_bytes.extend(len(message) for message in outbox)
         waypoints = {}
         for receiver, (agent, name) in enumerate(zip(agents, env.possible_agents, strict=True)):
             inbox = []
@@ -357,7 +360,8 @@ def play_onboard_episode(
 def evaluate_message_loss(
     policies: Any, seeds: Sequence[int], drops: Sequence[float] = (0.0, 0.1, 0.3), **env_kwargs: Any
 ) -> list[dict[str, float]]:
-    """What losing messages costs: one row per (drop, seed) with the agents' own Avg Unc and the env's metrics.
+    """What losing messages costs: one row per (drop, seed) with the agents' own Avg Unc and the env's metrics, and
+    the mean and largest size of the messages broadcast (bytes).
 
     :param policies: as :func:`play_onboard_episode`
     :param seeds: the episodes
@@ -377,6 +381,8 @@ def evaluate_message_loss(
                     "dropped": episode.dropped / max(episode.messages, 1),
                     "agent_avg_unc": episode.agent_mean("avg_unc"),
                     "agent_rmse": episode.agent_mean("rmse"),
+                    "message_bytes": float(np.mean(episode.broadcast_bytes)),
+                    "max_message_bytes": max(episode.broadcast_bytes),
                     **episode.episode_metrics,
                 }
             )

@@ -11,7 +11,7 @@ import torch
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.envs.observation import SensorReading
-from compass_sb3.messages import MeasurementMessage
+from compass_sb3.messages import MeasurementMessage, message_size
 from compass_sb3.model_files import load_model
 from compass_sb3.onboard import (
     BELIEF_METRICS,
@@ -148,6 +148,9 @@ def test_without_losses_each_agents_metrics_are_the_teams(tiny_model):
     episode = play_onboard_episode(tiny_model, 3, 0.0, **TINY)
     assert episode.dropped == 0 and episode.messages == 3 * 2 * (TINY["budget"] + 1)
     assert len(episode.actions) == TINY["budget"]
+    # one broadcast per robot per step, each at least the fixed part of a message (no samples, no detections)
+    assert len(episode.broadcast_bytes) == 3 * (TINY["budget"] + 1)
+    assert min(episode.broadcast_bytes) >= message_size(0, TINY["n_targets"], 0)
     for metrics in episode.agent_metrics:
         for key in BELIEF_METRICS:
             assert metrics[key] == pytest.approx(episode.episode_metrics[key], abs=1e-12)
@@ -174,6 +177,8 @@ def test_loss_evaluation_rows(tiny_model):
     for row in rows[:2]:
         assert row["dropped"] == 0 and row["agent_avg_unc"] == pytest.approx(row["avg_unc"], abs=1e-12)
     assert all(0 < row["dropped"] < 1 and row["agent_avg_unc"] >= row["avg_unc"] - 1e-12 for row in rows[2:])
+    for row in rows:  # no message is shorter than the fixed part (no samples, no detections)
+        assert message_size(0, TINY["n_targets"], 0) <= row["message_bytes"] <= row["max_message_bytes"]
 
 
 def test_message_losses_are_seeded_independent_draws():

@@ -168,15 +168,15 @@ def training_seconds(run: Run) -> int:
 
 
 def print_status(runs: tuple[Run, ...]) -> None:
-    """One line per run: agent steps, wall time, the critic's last explained variance, the newest model file."""
+    """One line per run: agent steps, wall time and rate, the critic's last explained variance, the newest model."""
     for run in runs:
         steps, model_file = newest_model(run)
         variance = explained_variance(run)
         shown = "-" if variance is None else f"{variance:.3f}"
-        hours = training_seconds(run) / 3600
-        print(
-            f"{run.name:28s} {steps:>9d} / {AGENT_STEPS}  {hours:5.2f} h  explained variance {shown:>6s}  {model_file}"
-        )
+        seconds = training_seconds(run)
+        rate = steps / seconds if seconds else 0.0
+        print(f"{run.name:28s} {steps:>9d} / {AGENT_STEPS}  {seconds / 3600:5.2f} h  {rate:4.0f} agent-steps/s  "
+              f"explained variance {shown:>6s}  {model_file}")  # fmt: skip
 
 
 def manifest_entry(run: Run, model_file: Path) -> dict[str, Any]:

@@ -24,7 +24,7 @@ PersistentMonitoring-v0:
   env_kwargs:
     info_gain_at: targets
 
-# The same setting sized for 2 CPU cores (about 120-140 agent-steps/s with two runs side by side): a smaller
+# The same setting sized for 2 CPU cores (about 250 agent-steps/s with two runs side by side): a smaller
 # network, 2 epochs, 1M agent steps, the paper's curriculum compressed to its first half (docs/zoo.md).
 PersistentMonitoringCPU-v0:
   n_envs: 16

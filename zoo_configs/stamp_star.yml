@@ -24,7 +24,7 @@ PersistentMonitoring-v0:
   env_kwargs:
     info_gain_at: targets
 
-# The same setting sized for 2 CPU cores (about 60 agent-steps/s beside another run: one network per agent): a smaller
+# The same setting sized for 2 CPU cores (one network per agent: slower than COMPASS): a smaller
 # network, 2 epochs, 1M agent steps, the paper's curriculum compressed to its first half (docs/zoo.md).
 PersistentMonitoringCPU-v0:
   n_envs: 16

@@ -58,7 +58,7 @@ def _matern32_in_place(scaled_sq_dist: np.ndarray, decay: np.ndarray | None = No
     return r
 
 
-def _sq_dist_xy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def sq_dist_xy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(n, m) squared distances between the points ``a`` (n, >= 2) and ``b`` (m, >= 2) in their first two columns.
 
     ``dx^2 + dy^2`` in two outer differences: a sum over the last axis of a (n, m, 2) temporary costs several times
@@ -109,7 +109,7 @@ class TargetBeliefs:
         self._query_kernels.clear()
 
     def _sq_dist_to_query(self, rows: np.ndarray) -> np.ndarray:
-        return _sq_dist_xy(rows, self.query_points)
+        return sq_dist_xy(rows, self.query_points)
 
     def reset(self) -> None:
         """Forget every observation."""
@@ -145,7 +145,7 @@ class TargetBeliefs:
     def scaled_sq_dist(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Squared scaled distances between ``(x, y, t)`` rows ``a`` (n, 3) and ``b`` (m, 3)."""
         d_time = np.subtract.outer(a[:, 2], b[:, 2])
-        return _sq_dist_xy(a, b) / self.space_length_scale**2 + d_time**2 / self.time_length_scale**2
+        return sq_dist_xy(a, b) / self.space_length_scale**2 + d_time**2 / self.time_length_scale**2
 
     def kernel(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Matérn kernel matrix between rows ``a`` (n, 3) and ``b`` (m, 3), without jitter."""
@@ -338,7 +338,7 @@ class TargetBeliefs:
 
     def _sq_dist_to_points(self, xy: np.ndarray) -> np.ndarray:
         """(n, Q) squared spatial distances between the rows and points ``xy`` (Q, 2)."""
-        return _sq_dist_xy(self.rows, np.asarray(xy, dtype=float))
+        return sq_dist_xy(self.rows, np.asarray(xy, dtype=float))
 
     def variance_of_each_at(self, xy: np.ndarray, t: float) -> np.ndarray:
         """(N,) the posterior variance of target ``j`` at its own point ``xy[j]`` (xy: (N, 2)) at time ``t``."""

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from compass_sb3.envs.belief import sq_dist_xy
+
 GRID_SIZE = 40
 GROUND_TRUTH_SIGMA = 0.1
 UNCERTAINTY_RADIUS = 0.1
@@ -31,18 +33,7 @@ def metric_grid(size: int = GRID_SIZE) -> np.ndarray:
 
 def ground_truth(grid: np.ndarray, target_positions: np.ndarray) -> np.ndarray:
     """(N, G) Gaussian bumps of peak 1 at the true target positions."""
-    return _bumps(_sq_dist(target_positions, grid))
-
-
-def _sq_dist(points: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """(N, G) squared distances between ``points`` (N, 2) and the cells ``grid`` (G, 2), in two outer differences
-    (a sum over the last axis of an (N, G, 2) temporary costs several times more, for the same bits)."""
-    sq = np.subtract.outer(points[:, 0], grid[:, 0])
-    sq *= sq
-    dy = np.subtract.outer(points[:, 1], grid[:, 1])
-    dy *= dy
-    sq += dy
-    return sq
+    return _bumps(sq_dist_xy(target_positions, grid))
 
 
 def _bumps(sq_dist: np.ndarray) -> np.ndarray:
@@ -77,7 +68,7 @@ def belief_metrics(
     :param mean: (N, G) GP mean on the grid
     :param std: (N, G) GP standard deviation on the grid
     """
-    sq_dist = _sq_dist(target_positions, grid)
+    sq_dist = sq_dist_xy(target_positions, grid)
     truth = _bumps(sq_dist)
     near = sq_dist <= UNCERTAINTY_RADIUS**2
     unc = (std * near).sum(-1) / np.maximum(near.sum(-1), 1)

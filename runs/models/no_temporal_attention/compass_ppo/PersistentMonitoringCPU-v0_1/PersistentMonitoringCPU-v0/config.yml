@@ -1,0 +1,44 @@
+n_envs: 16
+n_timesteps: 1000000.0
+policy: CompassPolicy
+policy_kwargs: dict(d_model=64, n_heads=4, n_layers=1, temporal_attention=False)
+n_steps: 100
+batch_size: 240
+n_epochs: 2
+learning_rate: 0.0001
+lr_decay: 0.1
+gamma: 0.99
+gae_lambda: 0.95
+clip_range: 0.2
+ent_coef: 0.01
+curriculum: true
+curriculum_steps: 500000
+reward_scale: 0.1
+env_kwargs:
+  n_nodes: 200
+  k_neighbors: 10
+  n_agents: 3
+  n_targets: 8
+  sensing_radius: 0.1
+  target_speed: 0.6
+  budget: 30
+  history: 8
+  pool_stride: 2
+  horizon: 0.2
+  reward_weights:
+  - 1.5
+  - 0.4
+  - 0.1
+  detection_position: target
+  info_gain_at: targets
+  space_length_scale: 0.1
+  time_length_scale: 3.0
+  window_length_scales: 1.993
+  sampling: clock
+  sample_spacing: 0.1
+  mission_end: truncation
+  communication: shared
+  obs_dtype: float16
+  track_metrics: false
+  render_mode: null
+  render_target: null

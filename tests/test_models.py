@@ -19,8 +19,16 @@ from compass_sb3.registration import PAPER_SETTING
 from compass_sb3.zoo import parse_policy_kwargs
 
 ENTRIES = read_manifest()
-# Issue 29: models/ keeps at most 8 models.
-MAX_MODELS = 8
+# Issue 30: models/ holds exactly these six, as (method, tag): COMPASS at two training seeds, STAMP* as the paper
+# defines it (no communication) and the paper's three ablations, all trained in the calibrated regime.
+SHIPPED = {
+    ("compass", None),
+    ("compass", "seed11"),
+    ("stamp_star_no_communication", None),
+    ("no_presence", None),
+    ("no_spatial_attention", None),
+    ("no_temporal_attention", None),
+}
 # The model cards' training length (models/README.md) and the size bound of the issue that asked for it.
 TRAINED_AGENT_STEPS = 1_000_000
 MAX_MODEL_BYTES = 10 * 2**20
@@ -53,7 +61,9 @@ def zip_data(path):
 def test_the_manifest_lists_every_model_file_once_and_each_has_a_model_card():
     listed = sorted(entry.file for entry in ENTRIES)
     assert sorted(path.name for path in MODELS_DIR.glob("*.zip")) == listed
-    assert 0 < len(listed) <= MAX_MODELS
+    assert sorted((entry.method, entry.tag or "") for entry in ENTRIES) == sorted(
+        (method, tag or "") for method, tag in SHIPPED
+    )
     cards = (MODELS_DIR / "README.md").read_text()
     assert "manifest.json" in cards
     for entry in ENTRIES:

@@ -26,7 +26,7 @@ from compass_sb3.onboard import (
 SHIPPED = Path(__file__).parents[1] / "models" / "compass_k200_m3.zip"
 TINY = dict(n_nodes=30, k_neighbors=6, n_agents=3, n_targets=2, budget=12)
 TINY_NET = dict(d_model=16, n_heads=2)
-# STAMP*: one network per agent, no centralized critic (as the shipped stamp_star models)
+# STAMP*: one network per agent, no centralized critic (as the shipped STAMP* model)
 PER_AGENT = dict(share_parameters=False, centralized_critic=False)
 REGIMES = {"default": {}, "short_memory": persistent_monitoring_v0.SHORT_MEMORY_REGIME}
 SHIPPED_STEPS = 4

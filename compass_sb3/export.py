@@ -3,7 +3,7 @@
 ::
 
     compass export models/compass_k200_m3.zip --out policy.onnx
-    compass export stamp_star.zip --agent-id 1 --out stamp_star_agent1.onnx
+    compass export models/stamp_star_no_communication_k200_m3.zip --agent-id 1 --out stamp_star_agent1.onnx
 
 The file holds the encoder and the neighbour-attention actor of ``CompassPolicy`` (no critic, no ``state``). Its
 inputs are the observation keys the actor reads (:func:`actor_input_names`), each one agent's observation with a

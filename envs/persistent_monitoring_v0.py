@@ -80,7 +80,7 @@ IG: the reduction of GP variance that this step's observations bring, summed ove
 is taken at each target's true position, which is where the paper's Avg Unc metric looks. The second is a
 privileged training signal (the true positions are also in `state`, which only the critic reads): the node-averaged
 IG mostly rewards misses in empty regions, and a policy trained on it gained about 1.6 times Auction's return with an
-Avg Unc close to Random's (docs/results.md).
+Avg Unc close to Random's (docs/research_log.md).
 CP: for each agent, one minus the mean variance (over targets) at its node before the step's observations (observing
 where the belief is already certain is redundant), and 1 for an agent that ends on the node of an earlier agent of
 the same step; averaged over agents. PP: the distance travelled by all agents.

@@ -26,7 +26,7 @@ PersistentMonitoring-v0:
     info_gain_at: targets
     communication: none
 
-# The same setting sized for 2 CPU cores (a network and a belief per agent: about 110 agent-steps/s beside another
+# The same setting sized for 2 CPU cores (a network and a belief per agent: about 120 agent-steps/s beside another
 # run): a smaller network, 2 epochs, 1M agent steps, the paper's curriculum compressed to its first half (docs/zoo.md).
 PersistentMonitoringCPU-v0:
   n_envs: 16

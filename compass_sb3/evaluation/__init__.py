@@ -2,7 +2,8 @@
 
 ::
 
-    compass eval --models compass=models/compass_k200_m3.zip stamp_star=PATH \\
+    compass eval --models compass=models/compass_k200_m3.zip \\
+        stamp_star_no_communication=models/stamp_star_no_communication_k200_m3.zip \\
         --nodes 100 200 400 --agents 2 3 5 --runs 10 --out results
 
 or, from Python, ``run_evaluation(EvaluationPlan(models={"compass": PATH}, nodes=[200], agents=[3]))``.

@@ -61,9 +61,7 @@ def zip_data(path):
 def test_the_manifest_lists_every_model_file_once_and_each_has_a_model_card():
     listed = sorted(entry.file for entry in ENTRIES)
     assert sorted(path.name for path in MODELS_DIR.glob("*.zip")) == listed
-    assert sorted((entry.method, entry.tag or "") for entry in ENTRIES) == sorted(
-        (method, tag or "") for method, tag in SHIPPED
-    )
+    assert len(ENTRIES) == len(SHIPPED) and {(entry.method, entry.tag) for entry in ENTRIES} == SHIPPED
     cards = (MODELS_DIR / "README.md").read_text()
     assert "manifest.json" in cards
     for entry in ENTRIES:

@@ -26,6 +26,7 @@ shared rows before it are those after it, corrected by the appended rows (``n_U 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,11 +106,14 @@ class TargetBeliefs:
         The spatial distances of each row to these points are computed once, when the row is added.
         """
         self.query_points = np.asarray(xy, dtype=float)
-        self._row_query_sq_dist = self._sq_dist_to_query(self.rows)
+        self._row_query_scaled_sq_dist = self._scaled_sq_dist_to_query(self.rows)
         self._query_kernels.clear()
 
-    def _sq_dist_to_query(self, rows: np.ndarray) -> np.ndarray:
-        return sq_dist_xy(rows, self.query_points)
+    def _scaled_sq_dist_to_query(self, rows: np.ndarray) -> np.ndarray:
+        """(b, Q) squared spatial distances of ``rows`` to the query points, divided by ``l_s^2``."""
+        sq = sq_dist_xy(rows, self.query_points)
+        sq /= self.space_length_scale**2
+        return sq
 
     def reset(self) -> None:
         """Forget every observation."""
@@ -119,7 +123,7 @@ class TargetBeliefs:
         self.member = np.empty((n, 0), dtype=bool)
         self.shared = np.empty(0, dtype=bool)
         self.shared_precision = np.empty((0, 0))
-        self._row_query_sq_dist = np.empty((0, len(self.query_points)))
+        self._row_query_scaled_sq_dist = np.empty((0, len(self.query_points)))
         # The kernel between every row and the rows outside the shared set (n, n - n_U), columns in table order:
         # what the solver's folds need, grown by the appends' kernel instead of recomputed per solver.
         self._unshared_kernel = np.empty((0, 0))
@@ -130,6 +134,7 @@ class TargetBeliefs:
         # The last prediction at the query points, per time: (number of its first row since the reset, its kernel
         # block (rows, Q)); the rows are still the table's while they have not been forgotten.
         self._query_kernels: dict[float, tuple[int, np.ndarray]] = {}
+        self._cross_buffer = 0
         # Changes of the table (appends, forgetting, refits): what the kept weights and the last append refer to.
         self._changes = 0
         # The shared rows' weights P k_U (n_U, Q) of the last prediction at the query points, per time, and the table
@@ -149,7 +154,7 @@ class TargetBeliefs:
 
     def kernel(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Matérn kernel matrix between rows ``a`` (n, 3) and ``b`` (m, 3), without jitter."""
-        return matern32(self.scaled_sq_dist(a, b))
+        return _matern32_in_place(self.scaled_sq_dist(a, b))
 
     def _jittered_kernel(self, rows: np.ndarray) -> np.ndarray:
         return self.kernel(rows, rows) + self.jitter * np.eye(len(rows))
@@ -169,7 +174,7 @@ class TargetBeliefs:
         # One kernel for every pair that involves a new row: the Schur update and the unshared rows' kernel read it.
         new_kernel = self.kernel(table_rows, rows)  # (n_old + b, b)
         new_block = new_kernel[n_old:][shared][:, shared]
-        new_block[np.diag_indices_from(new_block)] += self.jitter
+        new_block.flat[:: len(new_block) + 1] += self.jitter
         p_cross = np.zeros((len(precision), len(new_block)))  # P K_UB (old shared rows by new ones)
         before = _Append(n_old, len(rows), precision, p_cross, self._solver)
         if len(new_block) and not len(precision):
@@ -191,7 +196,9 @@ class TargetBeliefs:
         self.values = np.concatenate([self.values, np.where(member, values, 0.0)], axis=1)
         self.member = np.concatenate([self.member, member], axis=1)
         self.shared = np.concatenate([self.shared, shared])
-        self._row_query_sq_dist = np.concatenate([self._row_query_sq_dist, self._sq_dist_to_query(rows)])
+        self._row_query_scaled_sq_dist = np.concatenate(
+            [self._row_query_scaled_sq_dist, self._scaled_sq_dist_to_query(rows)]
+        )
         self._after_update()
         before.change = self._changes
         self._last_append = before
@@ -212,7 +219,7 @@ class TargetBeliefs:
         self.member = self.member[:, n_old:]
         self._unshared_kernel = self._unshared_kernel[n_old:, n_old - u_old :]
         self.shared = self.shared[n_old:]
-        self._row_query_sq_dist = self._row_query_sq_dist[n_old:]
+        self._row_query_scaled_sq_dist = self._row_query_scaled_sq_dist[n_old:]
         self._n_forgotten += n_old
         self._after_update()
 
@@ -253,14 +260,24 @@ class TargetBeliefs:
         """
         times = np.asarray(times, dtype=float)
         n_query = len(self.query_points)
-        cross = np.empty((self.n_rows, len(times), n_query))
+        if len(times) == 1:  # at a time of the last call, with no row added or forgotten since: its block as it is
+            last = self._query_kernels.get(float(times[0]))
+            if last is not None and last[0] == self._n_forgotten and len(last[1]) == self.n_rows:
+                self._query_kernels = {float(times[0]): last}
+                return last[1]
+        # The blocks of the last call stay readable (reused below): this call writes the other of two buffers.
+        self._cross_buffer = 1 - self._cross_buffer
+        cross = self._scratch.get(f"cross{self._cross_buffer}", (self.n_rows, len(times), n_query))
         kept: dict[float, tuple[int, np.ndarray]] = {}
         for i, t in enumerate(times.tolist()):
             first, block = self._query_kernels.get(t, (self._n_forgotten, cross[:0, 0]))
             reused = min(max(first + len(block) - self._n_forgotten, 0), self.n_rows)
             cross[:reused, i] = block[len(block) - reused :]
-            scaled = np.divide(self._row_query_sq_dist[reused:], self.space_length_scale**2, out=cross[reused:, i])
-            scaled += (self.rows[reused:, 2:3] - t) ** 2 / self.time_length_scale**2
+            scaled = np.add(
+                self._row_query_scaled_sq_dist[reused:],
+                (self.rows[reused:, 2:3] - t) ** 2 / self.time_length_scale**2,
+                out=cross[reused:, i],
+            )
             _matern32_in_place(scaled, self._scratch.get("decay", scaled.shape))
             kept[t] = (self._n_forgotten, cross[:, i])
         self._query_kernels = kept
@@ -389,20 +406,25 @@ class _Solver:
         k_ux = extra_kernel[self.shared]
         p_k_ux = precision @ k_ux  # Y for every extra row
         schur = extra_kernel[self.extra]
-        schur[np.diag_indices_from(schur)] += beliefs.jitter
+        schur.flat[:: len(schur) + 1] += beliefs.jitter
         schur -= k_ux.T @ p_k_ux
-        n_dropped = len(self.dropped)
-        joint = np.empty((n_dropped + len(self.extra),) * 2)
-        joint[:n_dropped, :n_dropped] = precision[np.ix_(self.dropped, self.dropped)]
-        np.negative(p_k_ux[self.dropped], out=joint[:n_dropped, n_dropped:])
-        joint[n_dropped:, :n_dropped] = joint[:n_dropped, n_dropped:].T
-        np.negative(schur, out=joint[n_dropped:, n_dropped:])
-        self.fold = _masked_inverse(joint[self.index[:, :, None], self.index[:, None, :]], mask)  # (N, w, w): B^-1
+        n_dropped, n_folded, width = len(self.dropped), len(self.dropped) + len(self.extra), self.index.shape[1]
+        # B over every folded row, then ``width`` unit-variance dummies: a target's block gathered with its padding on
+        # distinct dummies is invertible as it stands, and its inverse is zeroed there.
+        joint = np.zeros((n_folded + width,) * 2)
+        joint[:n_dropped, :n_dropped] = precision[self.dropped[:, None], self.dropped]
+        np.negative(p_k_ux[self.dropped], out=joint[:n_dropped, n_dropped:n_folded])
+        joint[n_dropped:n_folded, :n_dropped] = joint[:n_dropped, n_dropped:n_folded].T
+        np.negative(schur, out=joint[n_dropped:n_folded, n_dropped:n_folded])
+        joint[n_folded:, n_folded:].flat[:: width + 1] = 1.0
+        gather = np.where(mask, self.index, n_folded + np.arange(width))
+        pair = mask[:, :, None] & mask[:, None, :]
+        self.fold = np.linalg.inv(joint[gather[:, :, None], gather[:, None, :]]) * pair  # (N, w, w): B^-1
         self.projection = np.concatenate([self.coefficients, p_k_ux.T])
         x_values = np.concatenate(
             [self.coefficients[:, self.dropped], values[:, self.extra] - self.coefficients @ k_ux], axis=1
         )
-        own_x_values = np.take_along_axis(x_values, self.index, axis=1)
+        own_x_values = x_values[np.arange(len(x_values))[:, None], self.index]
         self.fold_values = (self.fold @ own_x_values[:, :, None])[:, :, 0]  # (N, w): B^-1 x(y)
 
     def predict(
@@ -414,16 +436,19 @@ class _Solver:
         :param u: the weights if already known (else formed here)
         :param scratch: where the n_U x Q kernel of the shared rows is written
         """
-        k_u = np.take(cross, self.shared, axis=0, out=scratch.get("k_u", (len(self.shared), cross.shape[1])))
+        k_u = scratch.get("k_u", (len(self.shared), cross.shape[1]))
+        np.take(cross, self.shared, axis=0, out=k_u, mode="clip")  # "clip": unbuffered (the indices are valid)
         u = self.precision @ k_u if u is None else u
         n_targets = len(self.active)
         projected = self.projection @ k_u
         mean = projected[:n_targets]
-        var = np.repeat(1.0 - np.einsum("uq,uq->q", k_u, u)[None], n_targets, axis=0)
+        var = np.empty((n_targets, cross.shape[1]))
+        np.subtract(1.0, np.einsum("uq,uq->q", k_u, u), out=var[0])
+        var[1:] = var[0]
         if self.index.shape[1]:
             n_dropped = len(self.dropped)
             x = np.empty((n_dropped + len(self.extra), cross.shape[1]))
-            np.take(u, self.dropped, axis=0, out=x[:n_dropped])
+            np.take(u, self.dropped, axis=0, out=x[:n_dropped], mode="clip")
             np.subtract(cross[self.extra], projected[n_targets:], out=x[n_dropped:])
             gathered = x[self.index]  # (N, width, Q)
             var += np.einsum("jwq,jwq->jq", gathered, self.fold @ gathered)
@@ -517,15 +542,6 @@ def _padded(owned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return positions, mask
 
 
-def _masked_inverse(blocks: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Inverses of the (N, w, w) ``blocks`` restricted to the positions ``mask`` (N, w) marks, zero elsewhere."""
-    pair = mask[:, :, None] & mask[:, None, :]
-    filled = np.where(pair, blocks, 0.0)
-    target, position = np.nonzero(~mask)
-    filled[target, position, position] = 1.0  # padded positions: a unit diagonal keeps the block invertible
-    return np.linalg.inv(filled) * pair
-
-
 class _Scratch:
     """Reusable buffers for a prediction's large intermediates, by name.
 
@@ -538,7 +554,7 @@ class _Scratch:
 
     def get(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """An uninitialised float array of ``shape`` that the next ``get`` of ``name`` overwrites."""
-        size = int(np.prod(shape))
+        size = math.prod(shape)
         buffer = self.buffers.get(name)
         if buffer is None or buffer.size < size:
             buffer = self.buffers[name] = np.empty(max(size, 2 * (0 if buffer is None else buffer.size)))

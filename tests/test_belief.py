@@ -359,6 +359,6 @@ def test_kept_query_kernel_equals_a_fresh_one():
         beliefs.add(rows, values, member)
         beliefs.forget_before(t - WINDOW * rng.uniform(0.2, 1.0))
         kept = beliefs._query_kernel([t, t + 0.2])
-        fresh = beliefs.cross_covariance(beliefs._row_query_sq_dist, [t, t + 0.2])
+        fresh = beliefs.cross_covariance(beliefs._sq_dist_to_points(beliefs.query_points), [t, t + 0.2])
         np.testing.assert_array_equal(kept, fresh)
         t += 0.05

@@ -915,7 +915,7 @@ def _check_mission_step(env, observations, rewards, infos, stamps: list[float]) 
     assert n <= (env.n_agents + env.n_targets) * in_window
     assert belief.shared_precision.shape == (belief.shared.sum(),) * 2
     assert belief.values.shape == belief.member.shape == (env.n_targets, n)
-    assert belief._row_query_sq_dist.shape == (n, env.n_nodes)
+    assert belief._row_query_scaled_sq_dist.shape == (n, env.n_nodes)
     return n
 
 

@@ -261,9 +261,10 @@ class TargetBeliefs:
         times = np.asarray(times, dtype=float)
         n_query = len(self.query_points)
         if len(times) == 1:  # at a time of the last call, with no row added or forgotten since: its block as it is
-            last = self._query_kernels.get(float(times[0]))
+            t = float(times[0])
+            last = self._query_kernels.get(t)
             if last is not None and last[0] == self._n_forgotten and len(last[1]) == self.n_rows:
-                self._query_kernels = {float(times[0]): last}
+                self._query_kernels = {t: last}
                 return last[1]
         # The blocks of the last call stay readable (reused below): this call writes the other of two buffers.
         self._cross_buffer = 1 - self._cross_buffer

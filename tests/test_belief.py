@@ -362,7 +362,8 @@ def test_kept_query_kernel_equals_a_fresh_one():
         fresh = beliefs.cross_covariance(beliefs._sq_dist_to_points(beliefs.query_points), [t, t + 0.2])
         np.testing.assert_array_equal(kept, fresh)
         # At one time of the last call, nothing changed since: its block itself; then the other time, both buffers.
-        np.testing.assert_array_equal(beliefs._query_kernel([t]), fresh[:, :12])
-        np.testing.assert_array_equal(beliefs._query_kernel([t + 0.2]), fresh[:, 12:])
+        n_query = len(beliefs.query_points)
+        np.testing.assert_array_equal(beliefs._query_kernel([t]), fresh[:, :n_query])
+        np.testing.assert_array_equal(beliefs._query_kernel([t + 0.2]), fresh[:, n_query:])
         np.testing.assert_array_equal(beliefs._query_kernel([t, t + 0.2]), fresh)
         t += 0.05

@@ -9,7 +9,7 @@
 2. evaluates the shipped COMPASS model (models/manifest.json; see models/README.md) against the same baselines at
    the paper's default setting (K=200, M=3, N=8, B=30), writing ``runs.csv``, ``evaluation.json``, ``table1.md``,
    ``table2.md``, ``comparison.md``, ``fig3_uncertainty.png`` and ``fig1_episode.png`` to ``<out>/eval``;
-3. prints both tables.
+3. prints both tables (cells: mean ± standard deviation over the runs; docs/results.md gives standard errors).
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ DEMO_RUNS = 20
 SHIPPED_RUNS = 20
 GRID_KEYS = ("n_nodes", "n_agents", "n_targets", "budget")
 HEURISTICS = ("auction", "coverage", "random")
+# What the printed tables' cells are (the evaluation's ``std=True``; docs/results.md gives standard errors).
+TABLE_CELLS = "mean ± standard deviation over the runs"
 
 
 def evaluate(model: Path, setting: dict[str, Any], runs: int, out: Path) -> str:
@@ -95,9 +97,11 @@ def main(argv: list[str] | None = None) -> None:
         folder / f"{DEMO_ENV}.zip", ENV_IDS[DEMO_ENV], args.runs, args.out / "tiny_eval" / folder.name
     )
     shipped_table = evaluate(model, PAPER_SETTING, args.model_runs, args.out / "eval")
-    print(f"\nBrief training ({args.n_timesteps} agent steps) on the tiny setting, {args.runs} runs per method:\n")
+    print(f"\nBrief training ({args.n_timesteps} agent steps) on the tiny setting, {args.runs} runs per method")
+    print(f"({TABLE_CELLS}):\n")
     print(tiny_table)
-    print(f"The trained model {model.name} at the paper's setting, {args.model_runs} runs per method:\n")
+    print(f"The trained model {model.name} at the paper's setting, {args.model_runs} runs per method")
+    print(f"({TABLE_CELLS}):\n")
     print(shipped_table)
     print(f"TensorBoard: tensorboard --logdir {args.out / 'runs'}")
 

@@ -27,8 +27,9 @@ measure; the team's belief still records everything, for the reward and the metr
 ## Time model
 Agents move at unit speed along edges; targets at `target_speed` times that speed. One action step moves every
 agent to a neighbour of its node; the step lasts as long as the longest of these moves, and agents that arrive
-earlier wait at their new node until it ends. Targets move, and the observations of the step are stamped, at the
-end of the step. There is no "stay" action (the paper's action set is the neighbour set).
+earlier wait at their new node until it ends. Targets move continuously; the agents sense along the way (Sensing),
+and the observations and reward are those at the step's end. There is no "stay" action (the paper's action set is the
+neighbour set).
 
 ## Sensing and belief
 An agent detects a target within `sensing_radius` of where it senses: every `sample_spacing` time units wherever it

@@ -54,7 +54,7 @@ def draw(scene: Scene, figure: Figure | None = None) -> np.ndarray:
         fig = Figure(figsize=(6, 6), dpi=100)
         FigureCanvasAgg(fig)
     fig.clear()
-    ax = fig.add_axes((0.02, 0.02, 0.84, 0.9))
+    ax = fig.add_axes((0.02, 0.07, 0.84, 0.85))  # room below for the legend, which inside would hide targets
     colorbar_ax = fig.add_axes((0.88, 0.1, 0.03, 0.74))
     image = ax.imshow(
         scene.uncertainty, origin="lower", extent=(0, 1, 0, 1), cmap="viridis", vmin=0.0, vmax=1.0, alpha=0.85
@@ -81,7 +81,9 @@ def draw(scene: Scene, figure: Figure | None = None) -> np.ndarray:
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title(scene.title)
-    ax.legend(loc="upper right", fontsize=7, framealpha=0.7)
+    ax.legend(
+        loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=len(scene.trajectories) + 1, fontsize=7, frameon=False
+    )
     # Agg draws it: the canvas made above, or pyplot's in human mode (its Agg-based backends)
     canvas = cast(FigureCanvasAgg, fig.canvas)
     canvas.draw()

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, cast
 
-import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import HParam, Image, TensorBoardOutputFormat
 
+from compass_sb3.config_files import ConfigError, read_run_file
 from compass_sb3.episode import ModelTeamPolicy, play_episode
 from compass_sb3.experiment import IMAGE_SEED_OFFSET, Experiment, write_yaml
 from compass_sb3.files import atomic_path
@@ -97,7 +97,7 @@ class TensorBoardRunRecord(BaseCallback):
             return
         if self.verbose:
             print(f"TensorBoard events in {folders[0]}")
-        arguments = yaml.safe_load(self.args_file.read_text()) or {}
+        arguments = read_run_file(self.args_file)
         write_yaml(self.args_file, {**arguments, "tensorboard_run": Path(folders[0]).name})
 
     def _on_step(self) -> bool:
@@ -109,7 +109,10 @@ def tensorboard_run_of(model_path: Path, env_id: str) -> str | None:
     args_file = model_path.parent / env_id / "args.yml"
     if not args_file.is_file():
         return None
-    return (yaml.safe_load(args_file.read_text()) or {}).get("tensorboard_run")
+    run = read_run_file(args_file).get("tensorboard_run")
+    if run is not None and not isinstance(run, str):
+        raise ConfigError(f"{args_file}: tensorboard_run must be a folder name, got {type(run).__name__}")
+    return run
 
 
 def make_callbacks(

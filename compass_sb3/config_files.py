@@ -16,6 +16,15 @@ class ConfigError(ValueError):
     """A problem in a hyperparameter file or in command-line overrides."""
 
 
+def yaml_problem(error: yaml.YAMLError) -> str:
+    """One line of what PyYAML found wrong and where (its own message spans several, with the text quoted)."""
+    if isinstance(error, yaml.MarkedYAMLError) and error.problem:
+        mark = error.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        return where + error.problem
+    return " ".join(str(error).split())
+
+
 def read_blocks(path: str | Path) -> dict[str, Any]:
     """All blocks of a YAML file (``yaml.safe_load``: no tags that build objects)."""
     path = Path(path)
@@ -24,10 +33,24 @@ def read_blocks(path: str | Path) -> dict[str, Any]:
     try:
         blocks = yaml.safe_load(path.read_text())
     except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {error}") from error
+        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
     if not isinstance(blocks, dict) or not all(isinstance(block, dict) for block in blocks.values()):
         raise ConfigError(f"{path}: must map env ids to blocks of hyperparameters")
     return blocks
+
+
+def read_run_file(path: str | Path) -> dict[str, Any]:
+    """A run folder's ``args.yml`` or ``config.yml`` as a mapping (``yaml.safe_load``); an empty file gives ``{}``."""
+    path = Path(path)
+    try:
+        content = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
+    if content is None:
+        return {}
+    if not isinstance(content, dict):
+        raise ConfigError(f"{path}: must be a mapping of keys to values, got {type(content).__name__}")
+    return content
 
 
 def parse_override(pairs: list[str] | None, flag: str) -> dict[str, Any]:
@@ -40,5 +63,5 @@ def parse_override(pairs: list[str] | None, flag: str) -> dict[str, Any]:
         try:
             parsed[key] = yaml.safe_load(value)
         except yaml.YAMLError as error:
-            raise ConfigError(f"{flag}: value of {key!r} is not valid YAML: {error}") from error
+            raise ConfigError(f"{flag}: value of {key!r} is not valid YAML: {yaml_problem(error)}") from None
     return parsed

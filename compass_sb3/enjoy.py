@@ -22,10 +22,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from compass_sb3.arguments import positive_int
-from compass_sb3.config_files import ConfigError, parse_override
+from compass_sb3.config_files import ConfigError, parse_override, read_run_file
 from compass_sb3.episode import ModelTeamPolicy, play_episode
 from compass_sb3.experiment import run_folders
 from compass_sb3.files import atomic_path, write_text_atomic
@@ -83,7 +82,10 @@ def experiment_env_kwargs(model_path: Path, env_id: str) -> dict[str, Any]:
     config = model_path.parent / env_id / "config.yml"
     if not config.is_file():
         return {}
-    return dict((yaml.safe_load(config.read_text()) or {}).get("env_kwargs") or {})
+    env_kwargs = read_run_file(config).get("env_kwargs") or {}
+    if not isinstance(env_kwargs, dict):
+        raise ConfigError(f"{config}: env_kwargs must be a mapping of keywords, got {type(env_kwargs).__name__}")
+    return dict(env_kwargs)
 
 
 def write_gif(path: Path, frames: list[np.ndarray]) -> None:

@@ -90,18 +90,21 @@ class CompassActor(nn.Module):
 
 
 def load_compass_model(model_path: str | os.PathLike) -> BaseAlgorithm:
-    """A ``CompassPPO`` model file loaded on the CPU (SB3's load); ``ValueError`` for a missing or unreadable file.
+    """A ``CompassPPO`` model file loaded on the CPU, checked first (:func:`compass_sb3.model_files.load_model`: none
+    of its pickled code runs); ``ValueError`` for a missing, unreadable or refused file.
 
     :param model_path: the ``.zip`` of a ``CompassPPO`` model
     """
-    from compass_sb3.ppo import CompassPPO
+    from compass_sb3.model_files import load_model
 
     path = Path(model_path)
     if not path.is_file():
         raise ValueError(f"model_path: no such model file {path}")
     try:
-        return CompassPPO.load(path, device="cpu")
-    except (KeyError, TypeError, ValueError, RuntimeError, OSError) as error:  # not an SB3 zip, or not this plugin's
+        return load_model(path, device="cpu")
+    except ValueError as error:  # refused by the check (its message names the file and the entry), or by SB3's load
+        raise ValueError(f"model_path: {error}") from None
+    except (KeyError, TypeError, RuntimeError, OSError) as error:  # an SB3 zip, but not this plugin's
         reason = f"{type(error).__name__}: {error}"
         raise ValueError(f"model_path: {path} is not a CompassPPO model file ({reason})") from None
 
@@ -153,7 +156,7 @@ def export_actor(
 ) -> Path:
     """Write the actor of a ``CompassPPO`` model as ONNX (torch's dynamo exporter), atomically; returns the path.
 
-    :param model: a ``CompassPPO`` model or its ``.zip`` (loaded with ``CompassPPO.load(path, device="cpu")``)
+    :param model: a ``CompassPPO`` model or its ``.zip`` (loaded with :func:`load_compass_model`)
     :param out_path: the ``.onnx`` file to write
     :param agent_id: the agent whose network a per-agent model (``share_parameters=False``) exports; None otherwise
     """

@@ -548,6 +548,30 @@ def test_enjoy_plays_in_the_env_of_the_experiment(two_experiments):
     assert message.startswith("compass enjoy: error: act: the model was trained with 2 targets")
 
 
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        ("env_kwargs: {budget: [3\n", "not valid YAML: line 2, column 1: expected ',' or ']'"),
+        ("!!python/object/apply:os.system ['touch {marker}']\n", "not valid YAML: line 1, column 1: could not"),
+        ("just a string\n", "must be a mapping of keys to values, got str"),
+        ("env_kwargs: [1, 2]\n", "env_kwargs must be a mapping of keywords, got list"),
+    ],
+)
+def test_a_run_folder_from_others_is_read_as_data(two_experiments, content, expected):
+    # compass enjoy -f reads the run's config.yml, compass train -i its args.yml: one line each, no tag runs
+    marker = two_experiments / "PWNED"
+    config = experiment(two_experiments, 1) / TINY / "config.yml"
+    config.write_text(content.replace("{marker}", str(marker)))
+    message = system_exit_message(["--env", TINY, "-f", str(two_experiments / "logs"), "--exp-id", "1"], enjoy_main)
+    assert message.startswith(f"compass enjoy: error: {config}: {expected}") and "\n" not in message
+    args = experiment(two_experiments, 1) / TINY / "args.yml"
+    args.write_text(content.replace("{marker}", str(marker)).replace("env_kwargs", "tensorboard_run"))
+    message = system_exit_message(train_args(two_experiments, "-tb", str(two_experiments / "runs"), "-i",
+                                             str(experiment(two_experiments, 1) / f"{TINY}.zip")))  # fmt: skip
+    assert message.startswith(f"compass train: error: {args}: ") and "\n" not in message
+    assert not marker.exists()
+
+
 def test_enjoy_errors_name_what_is_missing(two_experiments, tmp_path):
     logs = str(two_experiments / "logs")
     message = system_exit_message(["--env", TINY, "-f", logs, "--exp-id", "7"], enjoy_main)

@@ -287,7 +287,8 @@ def test_errors_are_one_line(tmp_path):
     from stable_baselines3 import PPO
 
     PPO("MlpPolicy", gymnasium.make("CartPole-v1"), n_steps=8, batch_size=8).save(tmp_path / "cartpole.zip")
-    with pytest.raises(SystemExit, match=r"^compass export: error: model: the policy must be a CompassPolicy, got Ac"):
+    # refused by the model-file check before anything is unpickled: its policy is not this plugin's
+    with pytest.raises(SystemExit, match=r"^compass export: error: model_path: .*cartpole\.zip: data entry 'policy_c"):
         main([str(tmp_path / "cartpole.zip"), "--out", str(out)])
     fresh_model(**PER_AGENT).save(tmp_path / "per_agent.zip")
     with pytest.raises(SystemExit, match=r"^compass export: error: agent_id must be an integer >= 0: the model has"):

@@ -145,3 +145,13 @@ def test_the_printed_sha256_is_the_manifests():
     entry = json.loads((MODELS_DIR / "manifest.json").read_text())[0]
     assert file_sha256(MODELS_DIR / entry["file"]) == entry["sha256"]
     assert np.all([len(file_sha256(SHIPPED)) == 64])
+
+
+def test_compass_export_refuses_a_crafted_file_without_running(tmp_path):
+    from compass_sb3.export import main
+
+    marker, out = tmp_path / "PWNED", tmp_path / "policy.onnx"
+    path = crafted(SHIPPED, tmp_path / "crafted.zip", "something_extra", marker)
+    with pytest.raises(SystemExit, match=r"^compass export: error: .*data entry 'something_extra'"):
+        main([str(path), "--out", str(out)])
+    assert not marker.exists() and not out.exists()

@@ -141,7 +141,11 @@ def test_layout_attributes_and_render_match_the_in_process_env():
 
 # ------------------------------------------------------------------------------------------ faults
 def kill_with_ray(vec_env, worker):
+    pid = vec_env.process_ids()[worker]
+    process = {pid: ("actor", process_start(pid))}
     ray.kill(vec_env.actors[worker])
+    # ray.kill is asynchronous: a step sent before it lands would still be answered (seen on a loaded machine)
+    assert wait_until_gone(process) == {}
 
 
 def kill_the_process(vec_env, worker):

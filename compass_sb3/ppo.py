@@ -41,7 +41,7 @@ from compass_sb3.files import atomic_path
 from compass_sb3.policies import CompassPolicy, ObservationLayout
 from compass_sb3.policies.layout import targets_from_node_features
 from compass_sb3.team_moves import draw_team_moves
-from compass_sb3.validation import is_integer, is_real, require
+from compass_sb3.validation import MAX_SEED, is_integer, is_real, require
 
 # Team episodes whose statistics are averaged in the logs (SB3's ep_info_buffer keeps 100 too).
 STATS_WINDOW = 100
@@ -70,6 +70,10 @@ CHECKED_HYPERPARAMETERS = (
     "learning_rate", "clip_range", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef", "vf_coef",
     "max_grad_norm", "lr_decay", "curriculum", "curriculum_steps", "reward_weights", "reward_scale", "torch_threads",
 )  # fmt: skip
+
+
+# SB3's keywords (of ``**kwargs``) that check_hyperparameters checks when they are given: SB3 takes any value of them.
+CHECKED_SB3_KEYWORDS = ("target_kl", "normalize_advantage", "seed")
 
 
 def check_hyperparameters(values: dict[str, Any]) -> None:
@@ -101,6 +105,17 @@ def check_hyperparameters(values: dict[str, Any]) -> None:
     threads = values["torch_threads"]
     require("torch_threads", threads, threads is None or (is_integer(threads) and threads >= 1),
             "None or an integer >= 1")  # fmt: skip
+    if "target_kl" in values:
+        target_kl = values["target_kl"]
+        require("target_kl", target_kl, target_kl is None or (is_real(target_kl) and target_kl > 0),
+                "None or a number > 0")  # fmt: skip
+    if "normalize_advantage" in values:
+        normalize = values["normalize_advantage"]
+        require("normalize_advantage", normalize, isinstance(normalize, bool), "True or False")
+    if "seed" in values:
+        seed = values["seed"]
+        require("seed", seed, seed is None or (is_integer(seed) and 0 <= seed <= MAX_SEED),
+                f"None or an integer in [0, {MAX_SEED}]")  # fmt: skip
 
 
 class CompassPPO(PPO):
@@ -156,7 +171,10 @@ class CompassPPO(PPO):
         **kwargs: Any,
     ) -> None:
         given = locals()
-        check_hyperparameters({name: given[name] for name in CHECKED_HYPERPARAMETERS})
+        check_hyperparameters({**{name: given[name] for name in CHECKED_HYPERPARAMETERS},
+                               **{name: kwargs[name] for name in CHECKED_SB3_KEYWORDS if name in kwargs}})  # fmt: skip
+        require("env", env, env is not None or not _init_setup_model,
+                "a VecEnv from compass_sb3.make_vec_env (None only while CompassPPO.load builds a model)")  # fmt: skip
         self.lr_decay = lr_decay
         self.curriculum = curriculum
         self.curriculum_steps = curriculum_steps
@@ -193,7 +211,7 @@ class CompassPPO(PPO):
 
     def _setup_model(self) -> None:
         # Here too, not only in __init__: ``load`` sets the saved values and its overrides after construction.
-        check_hyperparameters({name: getattr(self, name) for name in CHECKED_HYPERPARAMETERS})
+        check_hyperparameters({name: getattr(self, name) for name in (*CHECKED_HYPERPARAMETERS, *CHECKED_SB3_KEYWORDS)})
         if self.batch_size % self.team_size:
             raise ValueError(f"batch_size ({self.batch_size}) must be a multiple of M = {self.team_size}")
         if self.torch_threads is not None:
@@ -337,6 +355,8 @@ class CompassPPO(PPO):
         progress_bar: bool = False,
     ) -> CompassPPO:
         """SB3's ``learn``; TensorBoard runs are named ``CompassPPO_<n>``."""
+        whole = is_integer(total_timesteps) or (is_real(total_timesteps) and float(total_timesteps).is_integer())
+        require("total_timesteps", total_timesteps, whole and total_timesteps >= 0, "a whole number >= 0 (1e6 too)")
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     # ---------------------------------------------------------------------------------------- deployment

@@ -26,6 +26,11 @@ def is_real(value: Any) -> bool:
     return number and bool(np.isfinite(value))
 
 
+def is_choice(value: Any, choices: Any) -> bool:
+    """Whether ``value`` is one of the strings ``choices`` (an array or other non-string is not, whatever it holds)."""
+    return isinstance(value, str) and value in choices
+
+
 def require(name: str, value: Any, ok: bool, allowed: str) -> None:
     """Raise ``ValueError("<name> must be <allowed>, got <value>")`` unless ``ok``."""
     if not ok:

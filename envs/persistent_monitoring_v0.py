@@ -144,7 +144,7 @@ from compass_sb3.envs.observation import (
 )
 from compass_sb3.envs.rendering import MAP_RESOLUTION, Scene, draw
 from compass_sb3.envs.targets import ARC_STEP, TargetRoutes
-from compass_sb3.validation import is_integer, is_real, require
+from compass_sb3.validation import is_choice, is_integer, is_real, require
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -329,22 +329,23 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
                 isinstance(reward_weights, (list, tuple)) and len(reward_weights) == 3
                 and all(_in_range(w, 0, MAX_REWARD_WEIGHT) for w in reward_weights),
                 f"three numbers in [0, {MAX_REWARD_WEIGHT:g}] (w_info, w_cov, w_path)")  # fmt: skip
-        require("detection_position", detection_position, detection_position in DETECTION_POSITIONS,
+        require("detection_position", detection_position, is_choice(detection_position, DETECTION_POSITIONS),
                 f"one of {DETECTION_POSITIONS}")  # fmt: skip
-        require("info_gain_at", info_gain_at, info_gain_at in INFO_GAIN_SITES, f"one of {INFO_GAIN_SITES}")
+        require("info_gain_at", info_gain_at, is_choice(info_gain_at, INFO_GAIN_SITES), f"one of {INFO_GAIN_SITES}")
         scales = f"a number in [{MIN_SCALE:g}, {MAX_SCALE:g}]"
         require("space_length_scale", space_length_scale, _in_range(space_length_scale, MIN_SCALE, MAX_SCALE), scales)
         require("time_length_scale", time_length_scale, _in_range(time_length_scale, MIN_SCALE, MAX_SCALE), scales)
         require("window_length_scales", window_length_scales,
                 _in_range(window_length_scales, MIN_SCALE, MAX_SCALE), scales)  # fmt: skip
-        require("sampling", sampling, sampling in SAMPLINGS, f"one of {SAMPLINGS}")
+        require("sampling", sampling, is_choice(sampling, SAMPLINGS), f"one of {SAMPLINGS}")
         require("sample_spacing", sample_spacing, _in_range(sample_spacing, MIN_SCALE, MAX_SCALE), scales)
-        require("mission_end", mission_end, mission_end in MISSION_ENDS, f"one of {MISSION_ENDS}")
-        require("communication", communication, communication in COMMUNICATIONS, f"one of {COMMUNICATIONS}")
-        require("obs_dtype", obs_dtype, obs_dtype in OBS_DTYPES, f"one of {tuple(OBS_DTYPES)}")
+        require("mission_end", mission_end, is_choice(mission_end, MISSION_ENDS), f"one of {MISSION_ENDS}")
+        require("communication", communication, is_choice(communication, COMMUNICATIONS), f"one of {COMMUNICATIONS}")
+        require("obs_dtype", obs_dtype, is_choice(obs_dtype, OBS_DTYPES), f"one of {tuple(OBS_DTYPES)}")
         require("track_metrics", track_metrics, isinstance(track_metrics, bool), "True or False")
-        require("render_mode", render_mode, render_mode is None or render_mode in self.metadata["render_modes"],
-                f"None or one of {self.metadata['render_modes']}")  # fmt: skip
+        render_modes = self.metadata["render_modes"]
+        require("render_mode", render_mode, render_mode is None or is_choice(render_mode, render_modes),
+                f"None or one of {render_modes}")  # fmt: skip
         require("render_target", render_target,
                 render_target is None or (is_integer(render_target) and 0 <= render_target < n_targets),
                 f"None or an integer in [0, n_targets - 1] = [0, {n_targets - 1}]")  # fmt: skip

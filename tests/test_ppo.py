@@ -164,11 +164,26 @@ def test_defaults_follow_the_paper_and_run_on_one_cpu_thread():
         (dict(ent_coef=-0.01), "ent_coef must be a number >= 0"),
         (dict(max_grad_norm=0), "max_grad_norm must be a number > 0"),
         (dict(max_grad_norm=float("nan")), "max_grad_norm must be a number > 0"),
+        (dict(target_kl=-1.0), "target_kl must be None or a number > 0, got -1.0"),
+        (dict(normalize_advantage="yes"), "normalize_advantage must be True or False, got 'yes'"),
+        (dict(seed=-1), "seed must be None or an integer in \\[0, 2147483646\\], got -1"),
     ],
 )
 def test_bad_hyperparameters_fail_at_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
         tiny_model(make_vec_env(1, SMALL, seed=0), **kwargs)
+
+
+def test_a_model_needs_an_env_and_learn_a_whole_number_of_steps():
+    with pytest.raises(ValueError, match=r"^env must be a VecEnv from compass_sb3.make_vec_env .*got None$"):
+        CompassPPO("CompassPolicy", None)
+    model = tiny_model(make_vec_env(1, SMALL, seed=0))
+    for bad in (-5, 2.5, "100"):
+        with pytest.raises(ValueError, match=r"^total_timesteps must be a whole number >= 0"):
+            model.learn(bad)
+    assert model.num_timesteps == 0
+    model.learn(float(model.n_steps * model.n_envs))  # 1e6-style counts are whole numbers too
+    assert model.num_timesteps == model.n_steps * model.n_envs
 
 
 def test_values_given_on_load_are_checked_too(tmp_path):

@@ -87,6 +87,37 @@ def test_sigkill_of_compass_eval_leaves_no_worker_behind(tmp_path):
     assert_sigkill_leaves_no_orphan(main, ready, 3)
 
 
+def test_ctrl_c_of_compass_eval_stops_at_once_keeps_the_finished_runs_and_resumes(tmp_path):
+    out, n_runs = tmp_path / "out", 60
+    command = [sys.executable, "-m", "compass_sb3.evaluation", "--methods", "random", "--nodes", "100", "--agents",
+               "3", "--default-setting", "100", "3", "--runs", str(n_runs), "--workers", "2", "--no-progress",
+               "--out", str(out)]  # fmt: skip
+
+    def default_sigint() -> None:  # a background shell starts its jobs with SIGINT ignored
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    # SIGINT to the whole group, as a terminal's Ctrl-C sends it
+    main = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=default_sigint)  # fmt: skip
+    runs = out / "runs.csv"
+    try:
+        assert wait_for(lambda: runs.is_file() and len(runs.read_text().splitlines()) > 3, 120)
+        helpers = descendants(main.pid)
+        os.killpg(main.pid, signal.SIGINT)
+        assert main.wait(timeout=30) == 130
+        assert main.stderr.read().strip().endswith(f"interrupted; the finished runs are in {runs}, and the same "
+                                                   "command resumes")  # fmt: skip
+        assert wait_for(lambda: not alive(helpers), 10), f"still running after 10 s: {alive(helpers)}"
+    finally:
+        for pid in alive(descendants(main.pid)):
+            os.kill(pid, signal.SIGKILL)
+    rows = runs.read_text().splitlines()[1:]
+    assert 3 <= len(rows) < n_runs - 10  # the queued runs did not play first
+    resumed = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert f"{len(rows)} of {n_runs} runs already in {runs}; running {n_runs - len(rows)}" in resumed.stdout
+    assert len(runs.read_text().splitlines()) == 1 + n_runs
+
+
 def test_sigkill_of_a_script_with_env_worker_processes_leaves_no_worker_behind(tmp_path):
     script = tmp_path / "workers.py"
     script.write_text(

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from compass_sb3.arguments import positive_int
@@ -16,11 +17,13 @@ from compass_sb3.evaluation.plan import (
     PAPER_NODES,
     EvaluationPlan,
 )
-from compass_sb3.evaluation.runs import ERRORS_FILE
+from compass_sb3.evaluation.runs import ERRORS_FILE, RUNS_FILE
 from compass_sb3.ray_cluster import LOCAL_RAY
 from compass_sb3.registration import PAPER_SETTING
 
 PROG = "compass eval"
+# The exit status of a command that a Ctrl-C ended (128 + SIGINT, as a shell reports it).
+INTERRUPTED_EXIT_CODE = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -125,15 +128,20 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as error:
         raise SystemExit(f"{PROG}: error: {error}") from None
     use_ray, address = ray_from_argv(argv)
-    if not use_ray:
-        failures = execute_evaluation(plan, methods)
-    else:
-        from compass_sb3.ray_cluster import RayExecutor
+    try:
+        if not use_ray:
+            failures = execute_evaluation(plan, methods)
+        else:
+            from compass_sb3.ray_cluster import RayExecutor
 
-        executor = RayExecutor(address)
-        try:
-            failures = execute_evaluation(plan, methods, executor)
-        finally:
-            executor.shutdown(cancel_futures=True)
+            executor = RayExecutor(address)
+            try:
+                failures = execute_evaluation(plan, methods, executor)
+            finally:
+                executor.shutdown(cancel_futures=True)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; the finished runs are in {plan.out / RUNS_FILE}, and the same command resumes",
+              file=sys.stderr)  # fmt: skip
+        raise SystemExit(INTERRUPTED_EXIT_CODE) from None
     if failures:
         raise SystemExit(f"{PROG}: {failures} run(s) failed; see {plan.out / ERRORS_FILE} (rerun to retry)")

@@ -140,15 +140,31 @@ def run_all(
 
         finished = tqdm(finished, total=len(futures), desc="compass eval", unit="run")
     failures = 0
-    for future in finished:
-        spec = futures[future]
-        try:
-            append_row(runs, future.result(), RESULT_COLUMNS)
-        except Exception as error:  # one broken run must not lose the others
-            failures += 1
-            fields = spec_fields(spec)
-            append_row(out / ERRORS_FILE, {**fields, "error": f"{type(error).__name__}: {error}"}, (*fields, "error"))
+    recorded: set[concurrent.futures.Future] = set()
+    try:
+        for future in finished:
+            failures += _record(future, futures[future], out)
+            recorded.add(future)
+    except KeyboardInterrupt:
+        # Ctrl-C: no queued run starts; those already playing finish and are kept (a rerun resumes after them)
+        for future in futures:
+            future.cancel()
+        for future in concurrent.futures.as_completed([f for f in futures if f not in recorded and not f.cancelled()]):
+            if not isinstance(future.exception(), KeyboardInterrupt):  # a worker that got the Ctrl-C too: rerun
+                _record(future, futures[future], out)
+        raise
     return failures
+
+
+def _record(future: concurrent.futures.Future, spec: RunSpec, out: Path) -> int:
+    """Append a finished run's result to ``runs.csv``, or its error to ``errors.csv``; returns 1 for an error."""
+    try:
+        append_row(out / RUNS_FILE, future.result(), RESULT_COLUMNS)
+        return 0
+    except Exception as error:  # one broken run must not lose the others
+        fields = spec_fields(spec)
+        append_row(out / ERRORS_FILE, {**fields, "error": f"{type(error).__name__}: {error}"}, (*fields, "error"))
+        return 1
 
 
 def check_folder_record(

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from threadpoolctl import threadpool_limits
 
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3 import evaluation as ev
@@ -174,7 +175,9 @@ def test_an_executor_given_plays_the_same_runs_as_the_default_pool(make_executor
     out, _ = reference
     argv = ["--methods", *METHODS, *GRID, "--out", str(tmp_path), "--no-progress"]
     plan = plan_of([*argv, "--models", *(f"{method}={path}" for method, path in models.items())])
-    with contextlib.redirect_stdout(io.StringIO()), make_executor() as executor:
+    # One BLAS thread, as the default pool's workers run (a thread of this process would otherwise use as many as
+    # this process does, and the sums of a product differ in the last bit)
+    with contextlib.redirect_stdout(io.StringIO()), threadpool_limits(1), make_executor() as executor:
         assert ev.run_evaluation(plan, executor) == 0
         assert executor.submit(sum, [1, 2]).result() == 3  # left open: it is its owner's to shut down
     assert sorted(map(str, without_timing(raw_rows(tmp_path / "runs.csv")))) == sorted(

@@ -29,6 +29,13 @@ def test_the_defaults_are_the_papers_evaluation_and_the_command_lines():
     assert plan_from_argv([]) == plan
 
 
+def test_a_grid_of_one_setting_is_its_own_default_setting():
+    assert plan_from_argv(["--nodes", "100", "--agents", "2"]).default_setting == (100, 2)
+    assert plan_from_argv(["--nodes", "200", "400", "--agents", "3"]).default_setting == (200, 3)  # the paper's
+    with pytest.raises(ValueError, match=r"^--default-setting \[200, 3\] is not in --nodes x --agents; give one"):
+        plan_from_argv(["--nodes", "100", "400", "--agents", "2"])
+
+
 def test_the_command_line_fills_every_field():
     argv = ["--methods", "compass", "random", "--models", "compass=c.zip", "--nodes", "30", "40", "--agents", "2",
             "--targets", "2", "--budget", "10", "--runs", "2", "--fig3-runs", "3", "--default-setting", "30", "2",

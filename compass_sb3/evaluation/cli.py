@@ -39,9 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--budget", type=int, default=PAPER_SETTING["budget"], help="budget B")
     parser.add_argument("--runs", type=positive_int, default=DEFAULT_RUNS, help="runs per setting and method (tables)")
     parser.add_argument("--fig3-runs", type=int, default=DEFAULT_FIG3_RUNS, help="runs at the default setting (Fig. 3)")
-    parser.add_argument("--default-setting", nargs=2, type=int, metavar=("K", "M"),
-                        default=[PAPER_SETTING["n_nodes"], PAPER_SETTING["n_agents"]],
-                        help="the setting of Table II and the figures")  # fmt: skip
+    parser.add_argument("--default-setting", nargs=2, type=int, metavar=("K", "M"), default=None,
+                        help="the setting of Table II and the figures (default: the paper's, K=200 M=3, or the grid's "
+                             "only setting)")  # fmt: skip
     parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE",
                         help="other env keywords for every setting, as in training (e.g. k_neighbors:6)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of run 0 (run r uses seed + r)")
@@ -97,7 +97,7 @@ def plan_from_argv(argv: list[str] | None = None) -> EvaluationPlan:
         budget=args.budget,
         runs=args.runs,
         fig3_runs=args.fig3_runs,
-        default_setting=tuple(args.default_setting),
+        default_setting=default_setting(args.default_setting, args.nodes, args.agents),
         env_kwargs=env_kwargs,
         seed=args.seed,
         out=args.out,
@@ -113,6 +113,16 @@ def ray_from_argv(argv: list[str] | None = None) -> tuple[bool, str | None]:
     """Whether ``--ray`` is given, and its cluster address (None: a Ray started on this machine)."""
     address = build_parser().parse_args(argv).ray
     return address is not None, None if address in (None, LOCAL_RAY) else address
+
+
+def default_setting(given: list[int] | None, nodes: list[int], agents: list[int]) -> tuple[int, ...]:
+    """``--default-setting`` as given; if not, the paper's, or the grid's only setting when the paper's is not on it."""
+    if given is not None:
+        return tuple(given)
+    paper = (PAPER_SETTING["n_nodes"], PAPER_SETTING["n_agents"])
+    if paper[0] in nodes and paper[1] in agents or len(set(nodes)) * len(set(agents)) != 1:
+        return paper  # off a larger grid, the plan refuses it and names the flag
+    return (nodes[0], agents[0])
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -126,7 +126,8 @@ class EvaluationPlan:
                     f"METHOD{VARIANT_SEPARATOR}TAG with a TAG of letters, digits, '_', '.' or '-' for another model"
                 )
         if len(self.default_setting) != 2 or self.default_setting not in self.settings():
-            raise ValueError(f"--default-setting {list(self.default_setting)} is not in --nodes x --agents")
+            raise ValueError(f"--default-setting {list(self.default_setting)} is not in --nodes x --agents; give one "
+                             "of the grid's settings (K M), the one of Table II and the figures")  # fmt: skip
         reserved = sorted(set(self.env_kwargs) & set(RESERVED_ENV_KEYWORDS))
         if reserved:
             raise ValueError(

@@ -115,10 +115,10 @@ def ray_from_argv(argv: list[str] | None = None) -> tuple[bool, str | None]:
     return address is not None, None if address in (None, LOCAL_RAY) else address
 
 
-def default_setting(given: list[int] | None, nodes: list[int], agents: list[int]) -> tuple[int, ...]:
+def default_setting(given: list[int] | None, nodes: list[int], agents: list[int]) -> tuple[int, int]:
     """``--default-setting`` as given; if not, the paper's, or the grid's only setting when the paper's is not on it."""
     if given is not None:
-        return tuple(given)
+        return given[0], given[1]  # argparse's nargs=2
     paper = (PAPER_SETTING["n_nodes"], PAPER_SETTING["n_agents"])
     if paper[0] in nodes and paper[1] in agents or len(set(nodes)) * len(set(agents)) != 1:
         return paper  # off a larger grid, the plan refuses it and names the flag

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,8 @@ from compass_sb3.registration import env_constructor
 from compass_sb3.zoo import algorithm
 
 GIF_FRAME_MS = 250
+# SB3's CheckpointCallback names its files so (name_prefix "rl_model").
+CHECKPOINT_NAME = re.compile(r"rl_model_(\d+)_steps\.zip")
 # Env keywords that the GIF and the metrics need; --render-target sets the third that --env-kwargs may not.
 ENJOY_ENV_KWARGS = {"render_mode": "rgb_array", "track_metrics": True}
 
@@ -72,7 +75,10 @@ def find_model(
     if load_checkpoint is not None:
         name = f"rl_model_{load_checkpoint}_steps.zip"
     if not (folder / name).is_file():
-        raise ConfigError(f"no model {folder / name}")
+        steps = sorted(int(match[1]) for path in folder.glob("rl_model_*_steps.zip")
+                       if (match := CHECKPOINT_NAME.fullmatch(path.name)))  # fmt: skip
+        there = f" (its checkpoints: --load-checkpoint {', '.join(map(str, steps))})" if steps else ""
+        raise ConfigError(f"no model {folder / name}{there}")
     return folder / name
 
 

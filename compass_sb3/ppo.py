@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import os
 import pathlib
+import warnings
 from collections import deque
 from collections.abc import Iterable
 from typing import Any, cast
@@ -188,25 +189,28 @@ class CompassPPO(PPO):
             env = self._wrap_team_env(env)
         if rollout_buffer_class is TeamDictRolloutBuffer:
             rollout_buffer_kwargs = {"team_size": self.team_size, **(rollout_buffer_kwargs or {})}
-        super().__init__(
-            policy,
-            # SB3's load passes env=None (BaseAlgorithm's hint allows it, PPO's omits it)
-            env,  # type: ignore[arg-type]
-            learning_rate=learning_rate,
-            n_steps=n_steps,
-            batch_size=batch_size,
-            n_epochs=n_epochs,
-            gamma=gamma,
-            gae_lambda=gae_lambda,
-            clip_range=clip_range,
-            ent_coef=ent_coef,
-            vf_coef=vf_coef,
-            max_grad_norm=max_grad_norm,
-            rollout_buffer_class=rollout_buffer_class,
-            rollout_buffer_kwargs=rollout_buffer_kwargs,
-            _init_setup_model=_init_setup_model,
-            **kwargs,
-        )
+        with warnings.catch_warnings():
+            if not _init_setup_model:  # SB3's load: its batch-size check would read this constructor's defaults
+                warnings.filterwarnings("ignore", message="You have specified a mini-batch size", category=UserWarning)
+            super().__init__(
+                policy,
+                # SB3's load passes env=None (BaseAlgorithm's hint allows it, PPO's omits it)
+                env,  # type: ignore[arg-type]
+                learning_rate=learning_rate,
+                n_steps=n_steps,
+                batch_size=batch_size,
+                n_epochs=n_epochs,
+                gamma=gamma,
+                gae_lambda=gae_lambda,
+                clip_range=clip_range,
+                ent_coef=ent_coef,
+                vf_coef=vf_coef,
+                max_grad_norm=max_grad_norm,
+                rollout_buffer_class=rollout_buffer_class,
+                rollout_buffer_kwargs=rollout_buffer_kwargs,
+                _init_setup_model=_init_setup_model,
+                **kwargs,
+            )
         self.team_episodes: deque[dict[str, float]] = deque(maxlen=STATS_WINDOW)
 
     def _setup_model(self) -> None:

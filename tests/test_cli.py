@@ -583,6 +583,14 @@ def test_enjoy_errors_name_what_is_missing(two_experiments, tmp_path):
     assert message == f"compass enjoy: error: -i: no such model file {tmp_path / 'gone.zip'}"
     message = system_exit_message(["--env", TINY, "-f", logs, "--env-kwargs", "render_target:1"], enjoy_main)
     assert message.startswith("compass enjoy: error: --env-kwargs: ['render_target'] are set by compass enjoy")
+    # a run killed before its final save: the message names the checkpoints there
+    final = experiment(two_experiments, 1) / f"{TINY}.zip"
+    final.unlink()
+    checkpoints = sorted(int(p.name.split("_")[2]) for p in final.parent.glob("rl_model_*_steps.zip"))
+    assert checkpoints
+    message = system_exit_message(["--env", TINY, "-f", logs, "--exp-id", "1"], enjoy_main)
+    assert message == (f"compass enjoy: error: no model {final} (its checkpoints: --load-checkpoint "
+                       f"{', '.join(map(str, checkpoints))})")  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------- compass

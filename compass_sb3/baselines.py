@@ -179,11 +179,10 @@ class AuctionPolicy(TeamPolicy):
         self.graph = ObservedGraph.from_observation(next(iter(observations.values())))
         self.goals: dict[str, int] = {}
 
-    def target_goals(self, obs: dict[str, np.ndarray], newest: np.ndarray) -> np.ndarray:
+    def target_goals(self, newest: np.ndarray) -> np.ndarray:
         """(N,) each target's goal node: where its belief is highest one horizon ahead (mean plus std).
 
-        :param obs: one agent's observation
-        :param newest: (K, 4N + 1) the newest slot of its ``node_history``, as float64
+        :param newest: (K, 4N + 1) the newest slot of an agent's ``node_history``, as float64
         """
         n_targets = targets_from_node_features(newest.shape[1])
         mean_ahead = newest[:, 2 * n_targets : 3 * n_targets]
@@ -196,7 +195,7 @@ class AuctionPolicy(TeamPolicy):
         newest = first["node_history"][:, -1, :].astype(np.float64)  # (K, 4N + 1)
         n_targets = targets_from_node_features(newest.shape[1])
         std_now = newest[:, n_targets : 2 * n_targets]
-        goal_of_target = self.target_goals(first, newest)
+        goal_of_target = self.target_goals(newest)
         value_of_target = std_now[goal_of_target, np.arange(n_targets)]
         agents = list(observations)
         nodes = np.array([int(observations[a]["agent_node"][0]) for a in agents])

@@ -85,6 +85,7 @@ class TensorBoardRunRecord(BaseCallback):
     (``tensorboard_run``: the folder's name under ``-tb``), so that ``-i`` of this run's model continues that folder.
 
     :param args_file: the run's ``args.yml``
+    :param verbose: 1 prints where the events go
     """
 
     def __init__(self, args_file: Path, verbose: int = 0) -> None:

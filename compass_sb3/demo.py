@@ -27,7 +27,6 @@ DEMO_RUNS = 20
 # Evaluation runs per method of the shipped model.
 SHIPPED_RUNS = 20
 GRID_KEYS = ("n_nodes", "n_agents", "n_targets", "budget")
-HEURISTICS = ("auction", "coverage", "random")
 # What the printed tables' cells are (the evaluation's ``std=True``; docs/results.md gives standard errors).
 TABLE_CELLS = "mean ± standard deviation over the runs"
 
@@ -35,10 +34,11 @@ TABLE_CELLS = "mean ± standard deviation over the runs"
 def evaluate(model: Path, setting: dict[str, Any], runs: int, out: Path) -> str:
     """COMPASS and the heuristics on one setting (``compass eval``'s plan and run); returns Table I."""
     from compass_sb3.evaluation import EvaluationPlan, run_evaluation
+    from compass_sb3.evaluation.methods import heuristic_methods
 
     plan = EvaluationPlan(
         models={"compass": str(model)},
-        methods=("compass", *HEURISTICS),
+        methods=("compass", *heuristic_methods()),
         nodes=(setting["n_nodes"],),
         agents=(setting["n_agents"],),
         n_targets=setting["n_targets"],

@@ -176,7 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled)")
     parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help="env keywords")
     parser.add_argument("--render-target", type=int, default=None, help="target whose GP std is drawn (default all)")
-    parser.add_argument("-o", "--output-folder", type=Path, default=None, help="where to write (default: videos/)")
+    parser.add_argument("-o", "--output-folder", type=Path, default=None,
+                        help="where to write (default: videos/ beside the model)")  # fmt: skip
     return parser
 
 

@@ -141,6 +141,8 @@ class CompassPPO(PPO):
     :param reward_scale: factor on the team rewards the learner sees; returns of tens make the value loss swamp
         the policy gradient under gradient clipping (the logged returns stay unscaled)
     :param torch_threads: torch threads of this process on CPU (None leaves torch's setting)
+    :param rollout_buffer_class: the rollout buffer (default: minibatches of whole teams, ``TeamDictRolloutBuffer``)
+    :param rollout_buffer_kwargs: its keywords (``team_size`` is set from the env)
     :param kwargs: the other keywords of ``stable_baselines3.PPO`` (tensorboard_log, policy_kwargs, seed, ...)
     """
 

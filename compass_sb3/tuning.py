@@ -8,6 +8,7 @@ zoo block, ``best_hyperparameters.yml``, keyed by the env id, together with ever
 from __future__ import annotations
 
 import csv
+import inspect
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -21,9 +22,8 @@ from compass_sb3.experiment import Experiment, write_yaml
 from compass_sb3.files import atomic_path
 from compass_sb3.zoo import algorithm, format_policy_kwargs, parse_block
 
-# d_model values tried, and the heads used when the block names none (CompassPolicy's default).
+# d_model values tried.
 D_MODEL_CHOICES = (32, 64, 128)
-DEFAULT_N_HEADS = 4
 # The median pruner compares a trial with the others only after this many trials and evaluations (Optuna's
 # defaults are 5 and 0; these suit studies of 10-20 short trials with --n-evaluations 2).
 MEDIAN_PRUNER_STARTUP_TRIALS = 2
@@ -34,9 +34,16 @@ class NoTrialCompletedError(RuntimeError):
     """A study in which every trial was pruned or failed: there is no block to write."""
 
 
+def default_n_heads() -> int:
+    """The heads of a block that names none: ``CompassPolicy``'s default."""
+    from compass_sb3.policies import CompassPolicy
+
+    return inspect.signature(CompassPolicy.__init__).parameters["n_heads"].default
+
+
 def d_model_choices(policy_kwargs: dict[str, Any]) -> list[int]:
     """The ``d_model`` values of :data:`D_MODEL_CHOICES` that the block's ``n_heads`` divides; none is an error."""
-    n_heads = policy_kwargs.get("n_heads", DEFAULT_N_HEADS)
+    n_heads = policy_kwargs.get("n_heads", default_n_heads())
     choices = [d for d in D_MODEL_CHOICES if d % n_heads == 0]
     if not choices:
         raise ValueError(f"-optimize: the block's n_heads ({n_heads}) divides none of the d_model values tried, "
@@ -50,7 +57,7 @@ def sample_compass_ppo_params(trial: Any, n_agents: int, policy_kwargs: dict[str
     The block's other policy keywords (an ablation's switch, say) and its ``n_heads`` are kept; ``d_model`` is
     tried among the values of :data:`D_MODEL_CHOICES` that ``n_heads`` divides.
     """
-    n_heads = policy_kwargs.get("n_heads", DEFAULT_N_HEADS)
+    n_heads = policy_kwargs.get("n_heads", default_n_heads())
     d_model = trial.suggest_categorical("d_model", d_model_choices(policy_kwargs))
     return {
         "learning_rate": trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True),

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-# The largest seed a run may use: numpy's legacy and torch's seeds are taken as 32-bit values, and a few offsets are
-# added to a run's seed (evaluation and picture episodes), so the seeds given stay below 2**31.
+# The largest seed a run may use: numpy's legacy seeds are 32-bit values, and a few offsets are added to a run's seed
+# (evaluation and picture episodes, at most 20 000: compass_sb3.experiment), so the seeds used stay below 2**32.
 MAX_SEED = 2**31 - 2
 
 

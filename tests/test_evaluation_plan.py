@@ -11,6 +11,7 @@ import pytest
 from compass_sb3.evaluation import EvaluationPlan, plan_runs
 from compass_sb3.evaluation.cli import plan_from_argv
 from compass_sb3.registration import PAPER_SETTING
+from compass_sb3.validation import MAX_SEED
 
 # A small valid plan; each case below changes one field.
 SMALL = dict(methods=["compass", "random"], models={"compass": "c.zip"}, nodes=[30, 40], agents=[2], n_targets=2,
@@ -27,6 +28,10 @@ def test_the_defaults_are_the_papers_evaluation_and_the_command_lines():
     assert plan.methods[0] == "compass" and plan.methods[-3:] == ("auction", "coverage", "random")
     assert plan.runnable_methods() == ["auction", "coverage", "random"]  # no model files: the heuristics alone
     assert plan_from_argv([]) == plan
+
+
+def test_the_last_seed_may_be_max_seed():
+    assert EvaluationPlan(**{**SMALL, "seed": MAX_SEED - 2}).seed == MAX_SEED - 2  # runs 0-2 use up to MAX_SEED
 
 
 def test_a_grid_of_one_setting_is_its_own_default_setting():
@@ -66,7 +71,8 @@ def test_plan_runs_gives_common_random_numbers_and_more_runs_at_the_default_sett
     [
         (dict(runs=0), "--runs must be an integer >= 1, got 0"),
         (dict(seed=-5), "--seed must be an integer >= 0, got -5"),
-        (dict(seed=2**31 - 4), "--seed must be an integer from 0 to 2147483643 (run r uses seed + r"),
+        # three runs at the default setting: seeds seed .. seed + 2, the last at most MAX_SEED = 2**31 - 2
+        (dict(seed=2**31 - 3), "--seed must be an integer from 0 to 2147483644 (run r uses seed + r"),
         (dict(out=Path("/dev/null")), "--out: /dev/null is a file, not a folder"),
         (dict(env_kwargs={"nodes": 30}), "--env-kwargs: ['nodes'] are not keywords of persistent_monitoring_v0"),
         (dict(workers=0), "--workers must be an integer >= 1, got 0"),

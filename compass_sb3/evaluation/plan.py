@@ -102,11 +102,11 @@ class EvaluationPlan:
             if not is_integer(value) or (least is not None and value < least):
                 bound = f" >= {least}" if least is not None else ""
                 raise ValueError(f"{flag} must be an integer{bound}, got {value!r}")
-        last_seed = self.seed + max(self.runs, self.fig3_runs)
-        if last_seed > MAX_SEED:
+        last_run = max(self.runs, self.fig3_runs) - 1
+        if self.seed + last_run > MAX_SEED:
             raise ValueError(
-                f"--seed must be an integer from 0 to {MAX_SEED - max(self.runs, self.fig3_runs)} (run r uses seed + r,"
-                f" at most {MAX_SEED}), got {self.seed}"
+                f"--seed must be an integer from 0 to {MAX_SEED - last_run} (run r uses seed + r, at most {MAX_SEED}),"
+                f" got {self.seed}"
             )
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"--out: {self.out} is a file, not a folder")

@@ -55,7 +55,7 @@ def find_model(
     :param log_folder: the log folder of ``compass train``
     :param algo: the algorithm's name
     :param env_id: the env id
-    :param exp_id: the run number (0: the latest)
+    :param exp_id: the run number (0: the latest run that holds the model)
     :param load_best: the best evaluated model, not the final one
     :param load_checkpoint: the checkpoint of this many agent steps
     :param trained_agent: a model file outside the log folder (``-i``)
@@ -70,10 +70,12 @@ def find_model(
     runs = run_folders(log_folder, algo, env_id)
     if not runs:
         raise ConfigError(f"no experiment of {env_id} under {root}")
-    folder = runs[-1] if exp_id == 0 else root / f"{env_id}_{exp_id}"
     name = "best_model.zip" if load_best else f"{env_id}.zip"
     if load_checkpoint is not None:
         name = f"rl_model_{load_checkpoint}_steps.zip"
+    # the newest run that holds the model (a tuning study's folder, or a run still going, holds none)
+    with_model = [run for run in runs if (run / name).is_file()]
+    folder = (with_model or runs)[-1] if exp_id == 0 else root / f"{env_id}_{exp_id}"
     if not (folder / name).is_file():
         steps = sorted(int(match[1]) for path in folder.glob("rl_model_*_steps.zip")
                        if (match := CHECKPOINT_NAME.fullmatch(path.name)))  # fmt: skip
@@ -167,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--algo", default="compass_ppo", help="algorithm (compass_ppo)")
     parser.add_argument("--env", default="PersistentMonitoring-v0", help="env id")
     parser.add_argument("-f", "--log-folder", type=Path, default=Path("logs"), help="log folder of compass train")
-    parser.add_argument("--exp-id", type=int, default=0, help="experiment number (0: the latest)")
+    parser.add_argument("--exp-id", type=int, default=0, help="experiment number (0: the latest that holds the model)")
     parser.add_argument("-i", "--trained-agent", type=Path, default=None, help="a model .zip (instead of -f)")
     parser.add_argument("--load-best", action="store_true", help="the best evaluated model, not the final one")
     parser.add_argument("--load-checkpoint", type=int, default=None, metavar="STEPS", help="a checkpoint")

@@ -520,6 +520,10 @@ def test_enjoy_selects_the_experiment_and_model(two_experiments):
     assert checkpoint == experiment(two_experiments, 1) / "rl_model_160_steps.zip"
     with pytest.raises(ConfigError, match="no model .*_2/best_model.zip"):
         selected(exp_id=2, load_best=True)
+    # without --exp-id: the newest run that holds the model asked for (_10 and _2 hold no best model)
+    assert selected(load_best=True) == experiment(two_experiments, 1) / "best_model.zip"
+    experiment(two_experiments, 11).mkdir()  # a tuning study's folder: trials, no model
+    assert selected() == experiment(two_experiments, 10) / f"{TINY}.zip"
 
     enjoy_main(["--env", TINY, "-f", logs, "--exp-id", "1", "--load-best", "--deterministic"])
     videos = experiment(two_experiments, 1) / "videos"  # next to the selected model

@@ -105,15 +105,17 @@ class TensorBoardRunRecord(BaseCallback):
         return True
 
 
-def tensorboard_run_of(model_path: Path, env_id: str) -> str | None:
-    """The TensorBoard folder name the run of ``model_path`` wrote to (None if not recorded)."""
+def tensorboard_run_of(model_path: Path, env_id: str) -> Path | None:
+    """The TensorBoard folder the run of ``model_path`` wrote to, ``<its -tb>/<its run>`` (None if not recorded)."""
     args_file = model_path.parent / env_id / "args.yml"
     if not args_file.is_file():
         return None
-    run = read_run_file(args_file).get("tensorboard_run")
-    if run is not None and not isinstance(run, str):
-        raise ConfigError(f"{args_file}: tensorboard_run must be a folder name, got {type(run).__name__}")
-    return run
+    arguments = read_run_file(args_file)
+    run, root = arguments.get("tensorboard_run"), arguments.get("tensorboard_log")
+    for key, value in (("tensorboard_run", run), ("tensorboard_log", root)):
+        if value is not None and not isinstance(value, str):
+            raise ConfigError(f"{args_file}: {key} must be a folder name, got {type(value).__name__}")
+    return None if run is None or root is None else Path(root) / run
 
 
 def make_callbacks(

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import get_latest_run_id
 
 from compass_sb3.callbacks import close_eval_envs, make_callbacks, tensorboard_run_of
 from compass_sb3.experiment import Experiment
@@ -72,11 +73,18 @@ def train(
             continued = {key: value for key, value in config.algo_kwargs.items() if key != "policy_kwargs"}
             model = load_model(trained_agent, env=vec_env, tensorboard_log=tensorboard_log, verbose=verbose,
                                seed=experiment.seed, **continued)  # fmt: skip
-            # the events go on in the resumed run's own TensorBoard folder (SB3 alone would pick the newest one)
-            resumed = tensorboard_run_of(Path(trained_agent), experiment.env_id)
-            if tensorboard_log and resumed and (Path(tensorboard_log) / resumed).is_dir():
+            if tensorboard_log:
+                # The events go on in the resumed run's own folder when it is under this -tb (or, when its -tb has
+                # gone, moved with the logs, in the folder of its name here); else in a new run: SB3 alone would go
+                # on in the newest run there, which may be another experiment's.
+                resumed = tensorboard_run_of(Path(trained_agent), experiment.env_id)
+                root = Path(tensorboard_log)
+                if resumed is not None and not resumed.parent.exists():
+                    resumed = root / resumed.name
+                if resumed is None or resumed.parent.resolve() != root.resolve() or not resumed.is_dir():
+                    resumed = root / f"{experiment.env_id}_{get_latest_run_id(str(root), experiment.env_id) + 1}"
                 outputs = ["stdout", "tensorboard"] if verbose else ["tensorboard"]
-                model.set_logger(configure(str(Path(tensorboard_log) / resumed), outputs))
+                model.set_logger(configure(str(resumed), outputs))
         else:
             model = algo(config.policy, vec_env, tensorboard_log=tensorboard_log, seed=experiment.seed,
                          verbose=verbose, **config.algo_kwargs)  # fmt: skip

@@ -187,8 +187,15 @@ def test_tensorboard_gets_sb3_compass_image_and_hparams(trained):
     assert metrics == {"compass/team_return", "compass/avg_unc", "eval/mean_reward"}
 
 
+def copied_run(trained: Path, root: Path) -> None:
+    """The trained run's logs and TensorBoard folder copied under ``root``, as if it had been trained there."""
+    shutil.copytree(trained, root, dirs_exist_ok=True)
+    args = experiment(root) / TINY / "args.yml"
+    args.write_text(yaml.safe_dump({**yaml.safe_load(args.read_text()), "tensorboard_log": str(root / "runs")}))
+
+
 def test_continuing_with_i_adds_steps_and_extends_the_tensorboard_run(trained, tmp_path):
-    shutil.copytree(trained, tmp_path, dirs_exist_ok=True)
+    copied_run(trained, tmp_path)
     first = experiment(tmp_path) / f"{TINY}.zip"
     train_main(train_args(tmp_path, "-i", str(first), "-tb", str(tmp_path / "runs"), "--eval-freq", "-1"))
     folder = experiment(tmp_path, 2)  # a second run goes to _2
@@ -203,8 +210,18 @@ def test_continuing_with_i_adds_steps_and_extends_the_tensorboard_run(trained, t
     assert steps[:2] == [160, 320] and steps[2:] and min(steps[2:]) > 320 and max(steps) == model.num_timesteps
 
 
+def test_continuing_under_another_tensorboard_folder_starts_a_new_run_there(trained, tmp_path):
+    # another -tb holds a run of the same name from another experiment: it is left alone
+    first, other = experiment(trained) / f"{TINY}.zip", tmp_path / "other_runs"
+    (other / f"{TINY}_1").mkdir(parents=True)
+    train_main(train_args(tmp_path, "-i", str(first), "-tb", str(other), "--eval-freq", "-1", n=160))
+    assert sorted(p.name for p in other.iterdir()) == [f"{TINY}_1", f"{TINY}_2"]
+    assert not any((other / f"{TINY}_1").iterdir())
+    assert max(event.step for event in events(other / f"{TINY}_2").Scalars("compass/team_return")) > 320
+
+
 def test_continuing_an_older_run_writes_to_its_own_tensorboard_folder(trained, tmp_path):
-    shutil.copytree(trained, tmp_path, dirs_exist_ok=True)
+    copied_run(trained, tmp_path)
     runs = tmp_path / "runs"
     train_main(train_args(tmp_path, "-tb", str(runs), "--eval-freq", "-1", n=160))  # a newer run: _2 and runs/_2
     assert yaml.safe_load((experiment(tmp_path, 2) / TINY / "args.yml").read_text())["tensorboard_run"] == f"{TINY}_2"

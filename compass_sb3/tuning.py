@@ -174,6 +174,8 @@ def optimize(
         sampler=samplers[sampler](seed=seed), pruner=pruners[pruner](), direction="maximize", storage=storage,
         study_name=study_name, load_if_exists=storage is not None,
     )  # fmt: skip
+    if study.trials:  # a resumed study: a sampler seeded as at its start would suggest its first trials again
+        study.sampler = samplers[sampler](seed=seed + len(study.trials))
     save_path: Path | None = None
     try:
         study.optimize(objective, n_trials=n_trials, n_jobs=n_jobs)

@@ -297,6 +297,17 @@ def test_optimize_writes_a_ready_zoo_block_and_the_trials(tmp_path):
     assert float(row["learning_rate"]) == pytest.approx(config.algo_kwargs["learning_rate"])
 
 
+def test_a_resumed_study_does_not_replay_its_first_suggestions(tmp_path):
+    study = ["-optimize", "--n-trials", "1", "--eval-episodes", "1", "--n-evaluations", "1", "--sampler", "random",
+             "--storage", f"sqlite:///{tmp_path / 'study.db'}", "--study-name", "s"]  # fmt: skip
+    for _ in range(2):  # the same command twice, with the same --seed
+        train_main(train_args(tmp_path, *study))
+    with (experiment(tmp_path, 2) / "trials.csv").open() as stream:
+        first, second = list(csv.DictReader(stream))
+    assert (first["number"], second["number"]) == ("0", "1")
+    assert first["learning_rate"] != second["learning_rate"]
+
+
 def test_optimizing_an_ablation_keeps_its_switch(tmp_path):
     argv = train_args(tmp_path, "-optimize", "--n-trials", "1", "--eval-episodes", "1", "--n-evaluations", "1")
     argv[argv.index(str(COMPASS_YML))] = str(CONFIGS / "compass_no_presence.yml")

@@ -16,6 +16,26 @@ class ConfigError(ValueError):
     """A problem in a hyperparameter file or in command-line overrides."""
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key given twice in one mapping (PyYAML keeps the last, silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"the key {key!r} is given twice", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def safe_load(text: str) -> Any:
+    """``yaml.safe_load`` of ``text`` (no tags that build objects), refusing a key given twice in a mapping."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: no tag builds an object
+
+
 def yaml_problem(error: yaml.YAMLError) -> str:
     """One line of what PyYAML found wrong and where (its own message spans several, with the text quoted)."""
     if isinstance(error, yaml.MarkedYAMLError) and error.problem:
@@ -31,7 +51,7 @@ def read_blocks(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise ConfigError(f"{path}: no such hyperparameter file")
     try:
-        blocks = yaml.safe_load(path.read_text())
+        blocks = safe_load(path.read_text())
     except yaml.YAMLError as error:
         raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
     if not isinstance(blocks, dict) or not all(isinstance(block, dict) for block in blocks.values()):
@@ -43,7 +63,7 @@ def read_run_file(path: str | Path) -> dict[str, Any]:
     """A run folder's ``args.yml`` or ``config.yml`` as a mapping (``yaml.safe_load``); an empty file gives ``{}``."""
     path = Path(path)
     try:
-        content = yaml.safe_load(path.read_text())
+        content = safe_load(path.read_text())
     except yaml.YAMLError as error:
         raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
     if content is None:
@@ -61,7 +81,7 @@ def parse_override(pairs: list[str] | None, flag: str) -> dict[str, Any]:
         if not sep or not key:
             raise ConfigError(f"{flag}: expected key:value, got {pair!r}")
         try:
-            parsed[key] = yaml.safe_load(value)
+            parsed[key] = safe_load(value)
         except yaml.YAMLError as error:
             raise ConfigError(f"{flag}: value of {key!r} is not valid YAML: {yaml_problem(error)}") from None
     return parsed

@@ -301,8 +301,9 @@ def test_bad_blocks_fail_naming_file_block_and_key(tmp_path, block, match):
         ("- just\n- a list\n", "must map env ids to blocks"),
         (f"{TINY}: 3\n", "must map env ids to blocks"),
         ("", "must map env ids to blocks"),
+        (f"{TINY}:\n  n_epochs: 1\n  n_epochs: 3\n", "line 3, column 3: the key 'n_epochs' is given twice"),
     ],
-    ids=["syntax", "list", "scalar-block", "empty"],
+    ids=["syntax", "list", "scalar-block", "empty", "duplicate-key"],
 )
 def test_malformed_files_fail_naming_the_file(tmp_path, text, match):
     path = write_config(tmp_path, text)

@@ -16,12 +16,18 @@ class ConfigError(ValueError):
     """A problem in a hyperparameter file or in command-line overrides."""
 
 
+# YAML's merge key (``<<``), which SafeLoader resolves when it builds the mapping.
+MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
     """``yaml.SafeLoader`` that refuses a key given twice in one mapping (PyYAML keeps the last, silently)."""
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: set[Any] = set()
         for key_node, _ in node.value:
+            if key_node.tag == MERGE_TAG:  # ``<<: *anchor``: its keys may be given again here, as overrides
+                continue
             key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
             if key in seen:
                 raise yaml.constructor.ConstructorError(
@@ -45,15 +51,20 @@ def yaml_problem(error: yaml.YAMLError) -> str:
     return " ".join(str(error).split())
 
 
+def _read_yaml(path: Path) -> Any:
+    """The content of a YAML file (:func:`safe_load`); ``ConfigError`` naming the file and the problem's place."""
+    try:
+        return safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
+
+
 def read_blocks(path: str | Path) -> dict[str, Any]:
     """All blocks of a YAML file (``yaml.safe_load``: no tags that build objects)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such hyperparameter file")
-    try:
-        blocks = safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
+    blocks = _read_yaml(path)
     if not isinstance(blocks, dict) or not all(isinstance(block, dict) for block in blocks.values()):
         raise ConfigError(f"{path}: must map env ids to blocks of hyperparameters")
     return blocks
@@ -62,10 +73,7 @@ def read_blocks(path: str | Path) -> dict[str, Any]:
 def read_run_file(path: str | Path) -> dict[str, Any]:
     """A run folder's ``args.yml`` or ``config.yml`` as a mapping (``yaml.safe_load``); an empty file gives ``{}``."""
     path = Path(path)
-    try:
-        content = safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
+    content = _read_yaml(path)
     if content is None:
         return {}
     if not isinstance(content, dict):

@@ -11,7 +11,7 @@ import torch
 import yaml
 
 from compass_sb3 import CompassPPO, make_vec_env
-from compass_sb3.config_files import ConfigError, parse_override
+from compass_sb3.config_files import ConfigError, parse_override, read_blocks
 from compass_sb3.registration import ENV_IDS, env_constructor
 from compass_sb3.train import build_parser
 from compass_sb3.train import main as train_main
@@ -310,6 +310,11 @@ def test_malformed_files_fail_naming_the_file(tmp_path, text, match):
     with pytest.raises(ConfigError, match=match) as error:
         load_hyperparameters(path, TINY)
     assert str(error.value).startswith(f"{path}: ")
+
+
+def test_yaml_merge_keys_still_work_and_may_be_overridden(tmp_path):
+    text = f"base: &base {{n_epochs: 1, gamma: 0.9}}\n{TINY}:\n  <<: *base\n  n_epochs: 3\n"
+    assert read_blocks(write_config(tmp_path, text))[TINY] == {"n_epochs": 3, "gamma": 0.9}
 
 
 def test_missing_file_and_missing_block(tmp_path):

@@ -10,7 +10,7 @@ from stable_baselines3.common.logger import HParam, Image, TensorBoardOutputForm
 
 from compass_sb3.config_files import ConfigError, read_run_file
 from compass_sb3.episode import ModelTeamPolicy, play_episode
-from compass_sb3.experiment import IMAGE_SEED_OFFSET, Experiment, write_yaml
+from compass_sb3.experiment import CHECKPOINT_PREFIX, IMAGE_SEED_OFFSET, Experiment, write_yaml
 from compass_sb3.files import atomic_path
 from compass_sb3.ppo import CompassPPO
 
@@ -19,7 +19,7 @@ class AtomicCheckpointCallback(CheckpointCallback):
     """SB3's checkpoints, written atomically by ``CompassPPO.save``; ``save_freq`` given in agent steps."""
 
     def __init__(self, save_freq_agent_steps: int, save_path: Path, num_envs: int) -> None:
-        super().__init__(max(save_freq_agent_steps // num_envs, 1), str(save_path), name_prefix="rl_model")
+        super().__init__(max(save_freq_agent_steps // num_envs, 1), str(save_path), name_prefix=CHECKPOINT_PREFIX)
         self.save_freq_agent_steps = save_freq_agent_steps
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from compass_sb3.arguments import positive_int
 from compass_sb3.config_files import ConfigError, parse_override, read_run_file
 from compass_sb3.episode import ModelTeamPolicy, play_episode
-from compass_sb3.experiment import run_folders
+from compass_sb3.experiment import CHECKPOINT_PREFIX, run_folders
 from compass_sb3.files import atomic_path, write_text_atomic
 from compass_sb3.manifest import file_sha256
 from compass_sb3.model_files import load_model
@@ -35,8 +35,7 @@ from compass_sb3.registration import env_constructor
 from compass_sb3.zoo import algorithm
 
 GIF_FRAME_MS = 250
-# SB3's CheckpointCallback names its files so (name_prefix "rl_model").
-CHECKPOINT_NAME = re.compile(r"rl_model_(\d+)_steps\.zip")
+CHECKPOINT_NAME = re.compile(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip")
 # Env keywords that the GIF and the metrics need; --render-target sets the third that --env-kwargs may not.
 ENJOY_ENV_KWARGS = {"render_mode": "rgb_array", "track_metrics": True}
 
@@ -72,12 +71,12 @@ def find_model(
         raise ConfigError(f"no experiment of {env_id} under {root}")
     name = "best_model.zip" if load_best else f"{env_id}.zip"
     if load_checkpoint is not None:
-        name = f"rl_model_{load_checkpoint}_steps.zip"
+        name = f"{CHECKPOINT_PREFIX}_{load_checkpoint}_steps.zip"
     # the newest run that holds the model (a tuning study's folder, or a run still going, holds none)
     with_model = [run for run in runs if (run / name).is_file()]
     folder = (with_model or runs)[-1] if exp_id == 0 else root / f"{env_id}_{exp_id}"
     if not (folder / name).is_file():
-        steps = sorted(int(match[1]) for path in folder.glob("rl_model_*_steps.zip")
+        steps = sorted(int(match[1]) for path in folder.glob(f"{CHECKPOINT_PREFIX}_*_steps.zip")
                        if (match := CHECKPOINT_NAME.fullmatch(path.name)))  # fmt: skip
         there = f" (its checkpoints: --load-checkpoint {', '.join(map(str, steps))})" if steps else ""
         raise ConfigError(f"no model {folder / name}{there}")

@@ -35,6 +35,8 @@ DEFAULT_CONFIG = Path(str(importlib.resources.files("compass_sb3.zoo_configs") /
 # Evaluation episodes and the belief picture use seeds this far from the training seed (whose copies use seed + e).
 EVAL_SEED_OFFSET = 10_000
 IMAGE_SEED_OFFSET = 20_000
+# A run folder's checkpoints are <prefix>_<agent steps>_steps.zip (SB3's CheckpointCallback naming).
+CHECKPOINT_PREFIX = "rl_model"
 
 
 @dataclass

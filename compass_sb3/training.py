@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.utils import get_latest_run_id
+from stable_baselines3.common.utils import configure_logger
 
 from compass_sb3.callbacks import close_eval_envs, make_callbacks, tensorboard_run_of
 from compass_sb3.experiment import Experiment
@@ -81,10 +81,11 @@ def train(
                 root = Path(tensorboard_log)
                 if resumed is not None and not resumed.parent.exists():
                     resumed = root / resumed.name
-                if resumed is None or resumed.parent.resolve() != root.resolve() or not resumed.is_dir():
-                    resumed = root / f"{experiment.env_id}_{get_latest_run_id(str(root), experiment.env_id) + 1}"
-                outputs = ["stdout", "tensorboard"] if verbose else ["tensorboard"]
-                model.set_logger(configure(str(resumed), outputs))
+                if resumed is not None and resumed.parent.resolve() == root.resolve() and resumed.is_dir():
+                    outputs = ["stdout", "tensorboard"] if verbose else ["tensorboard"]
+                    model.set_logger(configure(str(resumed), outputs))
+                else:  # a new run, named and set up as SB3 does for a fresh learn()
+                    model.set_logger(configure_logger(verbose, tensorboard_log, experiment.env_id))
         else:
             model = algo(config.policy, vec_env, tensorboard_log=tensorboard_log, seed=experiment.seed,
                          verbose=verbose, **config.algo_kwargs)  # fmt: skip

@@ -42,7 +42,7 @@ from supersuit.vector import ConcatVecEnv, MarkovVectorEnv, ProcConcatVec
 
 from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.process import limit_blas_threads
-from compass_sb3.validation import is_integer, require
+from compass_sb3.validation import is_choice, is_integer, require
 
 if TYPE_CHECKING:
     from compass_sb3.ray_vec_env import RayVecEnv
@@ -325,7 +325,7 @@ def make_vec_env(
     :param num_workers: Ray actors (backend "ray"), 1 to ``n_envs``; each steps a contiguous chunk of copies
     """
     require("n_envs", n_envs, is_integer(n_envs) and n_envs >= 1, "an integer >= 1")
-    require("backend", backend, backend in VEC_ENV_BACKENDS, f"one of {VEC_ENV_BACKENDS}")
+    require("backend", backend, is_choice(backend, VEC_ENV_BACKENDS), f"one of {VEC_ENV_BACKENDS}")
     env_fns = [functools.partial(env_fn, **(env_kwargs or {})) for _ in range(n_envs)]
     vec_env: CompassVecEnv | RayVecEnv
     if backend == "ray":

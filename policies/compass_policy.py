@@ -27,7 +27,7 @@ from compass_sb3.policies.networks import (
     SpatioTemporalEncoder,
     ValueHead,
 )
-from compass_sb3.validation import is_integer, require
+from compass_sb3.validation import is_choice, is_integer, require
 
 # Observation keys the encoder reads; equal across the agents of one team decision.
 TEAM_KEYS = ("node_history", "history_mask", "node_graph", "graph_neighbors")
@@ -126,7 +126,7 @@ class CompassPolicy(ActorCriticPolicy):
         require(
             "spatial_attention_scope",
             spatial_attention_scope,
-            spatial_attention_scope in SPATIAL_ATTENTION_SCOPES,
+            is_choice(spatial_attention_scope, SPATIAL_ATTENTION_SCOPES),
             " or ".join(repr(scope) for scope in SPATIAL_ATTENTION_SCOPES),
         )
         if spatial_attention_scope != "graph" and not spatial_attention:

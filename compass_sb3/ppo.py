@@ -17,6 +17,7 @@ What it adds to ``stable_baselines3.PPO``:
 
 from __future__ import annotations
 
+import inspect
 import io
 import os
 import pathlib
@@ -117,6 +118,15 @@ def check_hyperparameters(values: dict[str, Any]) -> None:
         seed = values["seed"]
         require("seed", seed, seed is None or (is_integer(seed) and 0 <= seed <= MAX_SEED),
                 f"None or an integer in [0, {MAX_SEED}]")  # fmt: skip
+
+
+def check_keywords(algo: type[CompassPPO], keywords: dict[str, Any]) -> None:
+    """:func:`check_hyperparameters` of ``algo(**keywords)`` before any env exists: the constructor's defaults stand
+    for the checked keywords not given (``compass train -optimize`` checks a block's fixed values so, once)."""
+    parameters = inspect.signature(algo.__init__).parameters
+    defaults = {name: parameters[name].default for name in CHECKED_HYPERPARAMETERS}
+    checked = (*CHECKED_HYPERPARAMETERS, *CHECKED_SB3_KEYWORDS)
+    check_hyperparameters({**defaults, **{name: value for name, value in keywords.items() if name in checked}})
 
 
 class CompassPPO(PPO):

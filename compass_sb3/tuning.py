@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from compass_sb3.experiment import Experiment, write_yaml
 from compass_sb3.files import atomic_path
+from compass_sb3.ppo import check_keywords
 from compass_sb3.zoo import algorithm, format_policy_kwargs, parse_block
 
 # d_model values tried.
@@ -49,6 +50,10 @@ def d_model_choices(policy_kwargs: dict[str, Any]) -> list[int]:
         raise ValueError(f"-optimize: the block's n_heads ({n_heads}) divides none of the d_model values tried, "
                          f"{list(D_MODEL_CHOICES)}; use a power of two up to {max(D_MODEL_CHOICES)}")  # fmt: skip
     return choices
+
+
+# The keywords sample_compass_ppo_params sets in every trial (the block's own values of them are not used).
+SEARCHED_KEYWORDS = ("learning_rate", "n_epochs", "batch_size", "ent_coef", "clip_range", "gae_lambda", "policy_kwargs")
 
 
 def sample_compass_ppo_params(trial: Any, n_agents: int, policy_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -131,6 +136,8 @@ def optimize(
     config = experiment.hyperparameters
     n_timesteps, seed = experiment.n_timesteps, experiment.seed
     d_model_choices(config.algo_kwargs.get("policy_kwargs", {}))  # before any env exists
+    # A fixed value out of range would fail every trial, each with Optuna's traceback: refused once, before the study.
+    check_keywords(algo, {name: v for name, v in config.algo_kwargs.items() if name not in SEARCHED_KEYWORDS})
     samplers: dict[str, Callable[..., Any]] = {
         "random": optuna.samplers.RandomSampler,
         "tpe": optuna.samplers.TPESampler,

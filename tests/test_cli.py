@@ -30,6 +30,7 @@ from compass_sb3.enjoy import main as enjoy_main
 from compass_sb3.process import BLAS_THREAD_VARIABLES
 from compass_sb3.registration import env_constructor, resolve_env_kwargs
 from compass_sb3.train import main as train_main
+from compass_sb3.tuning import SEARCHED_KEYWORDS, sample_compass_ppo_params
 from compass_sb3.zoo import load_hyperparameters, parse_block
 
 CONFIGS = Path(__file__).parents[1] / "zoo_configs"
@@ -323,11 +324,33 @@ def test_optimizing_a_block_whose_heads_fit_no_d_model_fails_before_any_output(t
     assert not (tmp_path / "logs").exists()
 
 
-def test_optimizing_a_block_with_a_value_out_of_range_fails_in_trial_0_before_any_output(tmp_path):
+def test_optimizing_a_block_with_a_value_out_of_range_fails_before_the_study(tmp_path, monkeypatch):
+    import optuna
+
+    def no_study(*args, **kwargs):
+        raise AssertionError("the study was created: the value was refused only in a trial (with Optuna's traceback)")
+
+    monkeypatch.setattr(optuna, "create_study", no_study)
     argv = train_args(tmp_path, "-optimize", "--n-trials", "2", "-params", "gamma:1.5")
     message = system_exit_message(argv)
     assert message.startswith("compass train: error: gamma") and "[0, 1]" in message
     assert not (tmp_path / "logs").exists()
+
+
+def test_a_searched_keyword_out_of_range_in_the_block_is_not_refused(tmp_path):
+    # The trial's sampled value replaces the block's: a block's learning rate of 0 never reaches CompassPPO.
+    argv = train_args(tmp_path, "-optimize", "--n-trials", "1", "--eval-episodes", "1", "--n-evaluations", "1",
+                      "-params", "learning_rate:0")  # fmt: skip
+    train_main(argv)
+    config = load_hyperparameters(experiment(tmp_path) / "best_hyperparameters.yml", TINY)
+    assert config.algo_kwargs["learning_rate"] > 0
+
+
+def test_the_searched_keywords_are_those_a_trial_sets():
+    import optuna
+
+    trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+    assert set(sample_compass_ppo_params(trial, 3, {})) == set(SEARCHED_KEYWORDS)
 
 
 def test_an_interrupted_study_reports_the_trials_it_finished(tmp_path, monkeypatch):

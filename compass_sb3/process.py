@@ -1,18 +1,22 @@
-"""Process-wide settings for training and evaluating on a few CPU cores: BLAS threads, glibc's malloc, orphans.
+"""Process-wide settings for training and evaluating on a few CPU cores: BLAS threads, glibc's malloc, orphans, Ctrl-C.
 
 ``compass train`` applies the first two at start; the worker processes of ``compass eval`` and of ``make_vec_env``
 limit BLAS threads and end with the main process (:func:`end_with_process`), so a main process killed with SIGKILL
 leaves no orphans. A training script of your own can call them first. The first two leave the setting alone where
-the user has set the matching environment variables.
+the user has set the matching environment variables. :func:`first_interrupt_only` keeps a second Ctrl-C from
+breaking the save or report that the first one starts.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import select
+import signal
 import sys
 import threading
+from collections.abc import Iterator
 
 from threadpoolctl import threadpool_limits
 
@@ -85,3 +89,32 @@ def init_worker(main_pid: int) -> None:
     """
     end_with_process(main_pid)
     limit_blas_threads()
+
+
+@contextlib.contextmanager
+def first_interrupt_only(finishing: str) -> Iterator[None]:
+    """Within, the first Ctrl-C (SIGINT) raises ``KeyboardInterrupt`` as usual; later ones print one line and are
+    ignored, so that the wind-up the first one starts (a save, a report) is not broken by a second.
+
+    Outside the main thread, or where SIGINT has a handler other than Python's default (ignored, say), nothing changes.
+
+    :param finishing: what the wind-up does, for that line ("saving the model")
+    """
+    if threading.current_thread() is not threading.main_thread() or (
+        signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
+        yield
+        return
+
+    def later(signum: int, frame: object) -> None:
+        print(f"Ctrl-C again: ignored while {finishing}", file=sys.stderr)
+
+    def first(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGINT, later)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, first)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)

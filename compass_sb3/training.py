@@ -25,6 +25,7 @@ from stable_baselines3.common.utils import configure_logger
 from compass_sb3.callbacks import close_eval_envs, make_callbacks, tensorboard_run_of
 from compass_sb3.experiment import Experiment
 from compass_sb3.model_files import load_model
+from compass_sb3.process import first_interrupt_only
 from compass_sb3.zoo import algorithm
 
 
@@ -103,17 +104,18 @@ def train(
     if verbose:
         print(f"Saving to {save_path}")
     start = model.num_timesteps
-    try:
-        model.learn(experiment.n_timesteps, callback=callbacks, progress_bar=progress, tb_log_name=experiment.env_id,
-                    reset_num_timesteps=trained_agent is None)  # fmt: skip
-    except KeyboardInterrupt:
-        print("Interrupted: saving the model", file=sys.stderr)
-    except BaseException:
-        if model.num_timesteps > start:  # keep what was trained; a run that failed in its set-up saves nothing
-            model.save(save_path / f"{experiment.env_id}.zip")
-        raise
-    finally:
-        vec_env.close()
-        close_eval_envs(callbacks)
-    model.save(save_path / f"{experiment.env_id}.zip")
+    with first_interrupt_only("saving the model"):
+        try:
+            model.learn(experiment.n_timesteps, callback=callbacks, progress_bar=progress,
+                        tb_log_name=experiment.env_id, reset_num_timesteps=trained_agent is None)  # fmt: skip
+        except KeyboardInterrupt:
+            print("Interrupted: saving the model", file=sys.stderr)
+        except BaseException:
+            if model.num_timesteps > start:  # keep what was trained; a run that failed in its set-up saves nothing
+                model.save(save_path / f"{experiment.env_id}.zip")
+            raise
+        finally:
+            vec_env.close()
+            close_eval_envs(callbacks)
+        model.save(save_path / f"{experiment.env_id}.zip")
     return save_path

@@ -21,6 +21,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from compass_sb3.experiment import Experiment, write_yaml
 from compass_sb3.files import atomic_path
 from compass_sb3.ppo import check_keywords
+from compass_sb3.process import first_interrupt_only
 from compass_sb3.zoo import algorithm, format_policy_kwargs, parse_block
 
 # d_model values tried.
@@ -184,25 +185,26 @@ def optimize(
     if study.trials:  # a resumed study: a sampler seeded as at its start would suggest its first trials again
         study.sampler = samplers[sampler](seed=seed + len(study.trials))
     save_path: Path | None = None
-    try:
-        study.optimize(objective, n_trials=n_trials, n_jobs=n_jobs)
-    except KeyboardInterrupt:  # as the zoo: stop the study and report the trials finished so far
-        print("Interrupted: reporting the trials finished so far", file=sys.stderr)
-    finally:
-        # The folder appears once a trial has finished: a block refused in trial 0 (a value out of range, a bad
-        # env keyword) leaves none, and a study that fails later keeps the trials it finished.
-        finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
-        if any(trial.state in finished for trial in study.trials):
-            save_path = experiment.next_run_folder()
-            save_path.mkdir(parents=True, exist_ok=True)
-            write_trials_csv(save_path / "trials.csv", study.trials)
-    completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
-    if save_path is None or not completed:
-        listed = f"; see {save_path / 'trials.csv'}" if save_path is not None else ""
-        raise NoTrialCompletedError(f"-optimize: no trial of {len(study.trials)} completed{listed}")
-    best = study.best_trial
-    block = {"n_timesteps": config.raw["n_timesteps"], **best.user_attrs["block"]}
-    write_yaml(save_path / "best_hyperparameters.yml", {config.env_id: block})
-    print(f"Best trial {best.number}: mean team return {best.value:.3f}; block written to "
-          f"{save_path / 'best_hyperparameters.yml'}")  # fmt: skip
+    with first_interrupt_only("Optuna records the stopped trial and the trials are reported"):
+        try:
+            study.optimize(objective, n_trials=n_trials, n_jobs=n_jobs)
+        except KeyboardInterrupt:  # as the zoo: stop the study and report the trials finished so far
+            print("Interrupted: reporting the trials finished so far", file=sys.stderr)
+        finally:
+            # The folder appears once a trial has finished: a block refused in trial 0 (an env keyword out of its
+            # range) leaves none, and a study that fails later keeps the trials it finished.
+            finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+            if any(trial.state in finished for trial in study.trials):
+                save_path = experiment.next_run_folder()
+                save_path.mkdir(parents=True, exist_ok=True)
+                write_trials_csv(save_path / "trials.csv", study.trials)
+        completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+        if save_path is None or not completed:
+            listed = f"; see {save_path / 'trials.csv'}" if save_path is not None else ""
+            raise NoTrialCompletedError(f"-optimize: no trial of {len(study.trials)} completed{listed}")
+        best = study.best_trial
+        block = {"n_timesteps": config.raw["n_timesteps"], **best.user_attrs["block"]}
+        write_yaml(save_path / "best_hyperparameters.yml", {config.env_id: block})
+        print(f"Best trial {best.number}: mean team return {best.value:.3f}; block written to "
+              f"{save_path / 'best_hyperparameters.yml'}")  # fmt: skip
     return save_path

@@ -36,8 +36,8 @@ An agent detects a target within `sensing_radius` of where it senses: every `sam
 is, moving or waiting (`sampling="clock"`, default, as the authors' code), every `sample_spacing` of its own travel
 (`"travel"`), or at its node at the end of each step (`"step_end"`); each sample is stamped with its own time, and a
 visit is an instant at which some agent detects the target. With `detection_position="target"` (default, as the
-authors' code) a detection is recorded as y = 1 at the target's position and a miss as y = 0 at the agent's node;
-with `"agent"` (the paper's literal wording) both are recorded at the agent's node. Rows older than
+authors' code) a detection is recorded as y = 1 at the target's position and a miss as y = 0 where the sample was
+taken; with `"agent"` (the paper's literal wording) both are recorded where the sample was taken. Rows older than
 `window_length_scales * time_length_scale` are forgotten. The defaults are the authors' GP and sensing, calibrated
 against the paper's Table I (docs/calibration.md); `parallel_env(**SHORT_MEMORY_REGIME)` gives our earlier regime
 (temporal length scale 0.4, one sample per step end), in which a belief forgets within a few steps.
@@ -238,7 +238,7 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
     :param k_neighbors: k of the k-NN graph (paper: 10); graphs are resampled until connected
     :param n_agents: M, number of agents (paper: 3)
     :param n_targets: N, number of targets (paper: 8)
-    :param sensing_radius: r_sense, detection radius around an agent's node (paper: 0.1)
+    :param sensing_radius: r_sense, detection radius around where an agent senses (paper: 0.1)
     :param target_speed: target speed as a fraction of the agents' speed (paper: 0.6)
     :param budget: B, action steps per agent per episode (paper: 30)
     :param history: H, frames kept in each node's feature history (ours: 8)

@@ -7,7 +7,7 @@ Avg Unc, Avg JSD, Min Visits and Avg Visits beside Table I, and the bars of issu
 
 Run from the repository root, one candidate at a time (the CPU is shared)::
 
-    nice -n 10 python research/calibration.py --candidates authors_gp authors_sensing
+    nice -n 10 python research/calibration.py --candidates travel clock
     python research/calibration.py --report-only   # tables from the runs already written
 
 Each candidate's runs go to ``research/calibration/<candidate>/`` (``compass eval``'s folder: runs.csv, its

@@ -39,6 +39,9 @@ def test_a_grid_of_one_setting_is_its_own_default_setting():
     assert plan_from_argv(["--nodes", "200", "400", "--agents", "3"]).default_setting == (200, 3)  # the paper's
     with pytest.raises(ValueError, match=r"^--default-setting \[200, 3\] is not in --nodes x --agents; give one"):
         plan_from_argv(["--nodes", "100", "400", "--agents", "2"])
+    assert EvaluationPlan(nodes=[100], agents=[2]).default_setting == (100, 2)  # the Python API as the command line
+    with pytest.raises(ValueError, match=r"^--default-setting \[200, 3\] is not in --nodes x --agents; give one"):
+        EvaluationPlan(nodes=[100], agents=[2], default_setting=(200, 3))  # given, not replaced
 
 
 def test_the_command_line_fills_every_field():

@@ -131,3 +131,35 @@ def test_sigkill_of_a_script_with_env_worker_processes_leaves_no_worker_behind(t
     )
     main = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, start_new_session=True)
     assert_sigkill_leaves_no_orphan(main, lambda: main.stdout.readline().strip() == "ready", 2)  # two env workers
+
+
+def test_a_second_ctrl_c_of_compass_train_does_not_break_the_final_save(tmp_path):
+    from compass_sb3 import CompassPPO
+
+    env_id = "PersistentMonitoringTiny-v0"
+    command = [sys.executable, "-m", "compass_sb3.cli", "train", "--algo", "compass_ppo", "--env", env_id, "-conf",
+               str(Path(__file__).parent.parent / "zoo_configs" / "compass.yml"), "-f", str(tmp_path / "logs"),
+               "-n", "1000000", "--seed", "0", "--verbose", "0", "--num-cpus", "2"]  # fmt: skip
+
+    def default_sigint() -> None:  # a background shell starts its jobs with SIGINT ignored
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    main = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=default_sigint)  # fmt: skip
+    run = tmp_path / "logs" / "compass_ppo" / f"{env_id}_1"
+    try:
+        assert wait_for(lambda: (run / env_id / "args.yml").is_file(), 120), "training never started"
+        time.sleep(3)  # inside learn()
+        os.killpg(main.pid, signal.SIGINT)
+        lines = []
+        for line in main.stderr:  # a second Ctrl-C as soon as the first one's save begins
+            lines.append(line)
+            if line.startswith("Interrupted: saving the model"):
+                os.killpg(main.pid, signal.SIGINT)
+                break
+        assert main.wait(timeout=60) == 0, "".join(lines) + main.stderr.read()
+        assert "Ctrl-C again: ignored while saving the model" in main.stderr.read()
+    finally:
+        for pid in alive(descendants(main.pid) | {main.pid}):
+            os.kill(pid, signal.SIGKILL)
+    assert CompassPPO.load(run / f"{env_id}.zip").num_timesteps > 0

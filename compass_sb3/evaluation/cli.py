@@ -97,7 +97,7 @@ def plan_from_argv(argv: list[str] | None = None) -> EvaluationPlan:
         budget=args.budget,
         runs=args.runs,
         fig3_runs=args.fig3_runs,
-        default_setting=default_setting(args.default_setting, args.nodes, args.agents),
+        default_setting=None if args.default_setting is None else tuple(args.default_setting),
         env_kwargs=env_kwargs,
         seed=args.seed,
         out=args.out,
@@ -113,16 +113,6 @@ def ray_from_argv(argv: list[str] | None = None) -> tuple[bool, str | None]:
     """Whether ``--ray`` is given, and its cluster address (None: a Ray started on this machine)."""
     address = build_parser().parse_args(argv).ray
     return address is not None, None if address in (None, LOCAL_RAY) else address
-
-
-def default_setting(given: list[int] | None, nodes: list[int], agents: list[int]) -> tuple[int, int]:
-    """``--default-setting`` as given; if not, the paper's, or the grid's only setting when the paper's is not on it."""
-    if given is not None:
-        return given[0], given[1]  # argparse's nargs=2
-    paper = (PAPER_SETTING["n_nodes"], PAPER_SETTING["n_agents"])
-    if paper[0] in nodes and paper[1] in agents or len(set(nodes)) * len(set(agents)) != 1:
-        return paper  # off a larger grid, the plan refuses it and names the flag
-    return (nodes[0], agents[0])
 
 
 def main(argv: list[str] | None = None) -> None:

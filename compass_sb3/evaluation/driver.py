@@ -148,6 +148,7 @@ def write_reports(plan: EvaluationPlan, methods: list[str]) -> None:
     :param methods: the methods to report
     """
     rows = [row for row in read_results(plan.out / RUNS_FILE) if row["method"] in methods]
+    assert plan.default_setting is not None  # resolved when the plan was built
     n_nodes, n_agents = plan.default_setting
     nodes, agents = list(plan.nodes), list(plan.agents)
     write_text_atomic(plan.out / "table1.md", table1(rows, methods, nodes, agents, plan.runs, n_nodes, plan.std))

@@ -53,7 +53,8 @@ class EvaluationPlan:
     :param budget: decision steps B of every setting
     :param runs: runs per setting and method (the tables)
     :param fig3_runs: runs at the default setting (Fig. 3; the tables use the first ``runs``)
-    :param default_setting: (K, M) of Table II, comparison.md and the figures, on the grid
+    :param default_setting: (K, M) of Table II, comparison.md and the figures, on the grid (None: the paper's, or
+        the grid's only setting when the paper's is not on it)
     :param env_kwargs: other env keywords, for every run (as in training, e.g. ``k_neighbors=6``)
     :param seed: seed of run 0 (run r of every method and setting uses ``seed + r``: common random numbers)
     :param out: the output folder
@@ -73,7 +74,7 @@ class EvaluationPlan:
     budget: int = PAPER_SETTING["budget"]
     runs: int = DEFAULT_RUNS
     fig3_runs: int = DEFAULT_FIG3_RUNS
-    default_setting: tuple[int, int] = (PAPER_SETTING["n_nodes"], PAPER_SETTING["n_agents"])
+    default_setting: tuple[int, int] | None = None
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     seed: int = DEFAULT_SEED
     out: Path = Path("results")
@@ -84,8 +85,11 @@ class EvaluationPlan:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("methods", "nodes", "agents", "default_setting"):
+        for name in ("methods", "nodes", "agents"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
+        given = self.default_setting
+        object.__setattr__(self, "default_setting", _default_setting(self.nodes, self.agents) if given is None
+                           else tuple(given))  # fmt: skip
         object.__setattr__(self, "models", {method: str(path) for method, path in dict(self.models).items()})
         object.__setattr__(self, "env_kwargs", dict(self.env_kwargs))
         object.__setattr__(self, "out", Path(self.out))
@@ -125,8 +129,10 @@ class EvaluationPlan:
                     f"--models: {method!r} is not a learned method; learned methods: {list(learned_methods())}, or "
                     f"METHOD{VARIANT_SEPARATOR}TAG with a TAG of letters, digits, '_', '.' or '-' for another model"
                 )
-        if len(self.default_setting) != 2 or self.default_setting not in self.settings():
-            raise ValueError(f"--default-setting {list(self.default_setting)} is not in --nodes x --agents; give one "
+        table_setting = self.default_setting
+        assert table_setting is not None  # resolved in __post_init__
+        if len(table_setting) != 2 or table_setting not in self.settings():
+            raise ValueError(f"--default-setting {list(table_setting)} is not in --nodes x --agents; give one "
                              "of the grid's settings (K M), the one of Table II and the figures")  # fmt: skip
         reserved = sorted(set(self.env_kwargs) & set(RESERVED_ENV_KEYWORDS))
         if reserved:
@@ -145,7 +151,7 @@ class EvaluationPlan:
             raise ValueError(f"--models names {unused}, which --methods does not include")
         if self.distinct_destinations:
             extra = tuple(self.env_kwargs.items())
-            setting = (*self.default_setting, self.n_targets, self.budget, 0, self.seed, extra)
+            setting = (*table_setting, self.n_targets, self.budget, 0, self.seed, extra)
             communication = {m: RunSpec(m, *setting).env_kwargs().get("communication") for m in self.methods}
             silent = [m for m in self.methods if is_learned(m) and communication[m] == SILENT]
             if silent:
@@ -202,3 +208,11 @@ def plan_runs(plan: EvaluationPlan, methods: Sequence[str]) -> list[RunSpec]:
                             plan.distinct_destinations)
                 )  # fmt: skip
     return specs
+
+
+def _default_setting(nodes: Sequence[int], agents: Sequence[int]) -> tuple[int, int]:
+    """The paper's setting, or the grid's only setting when the paper's is not on it."""
+    paper = (PAPER_SETTING["n_nodes"], PAPER_SETTING["n_agents"])
+    if paper[0] in nodes and paper[1] in agents or len(set(nodes)) * len(set(agents)) != 1:
+        return paper  # off a larger grid, check() refuses it and names the flag
+    return (nodes[0], agents[0])

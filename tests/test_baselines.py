@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from compass_sb3 import baselines
 from compass_sb3.baselines import (
@@ -319,8 +320,7 @@ def test_random_draws_every_valid_move_uniformly():
     draws = np.array([policy.act(observations)["agent_0"] for _ in range(3000)])
     counts = np.array([(draws == a).sum() for a in valid])
     assert counts.sum() == len(draws)  # nothing outside the mask
-    expected = len(draws) / len(valid)
-    assert np.abs(counts - expected).max() < 5 * np.sqrt(expected)
+    assert scipy.stats.chisquare(counts).pvalue > 1e-3  # uniform over the valid moves
 
 
 def test_random_baseline_does_not_reuse_the_env_numbers():

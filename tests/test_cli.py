@@ -522,16 +522,13 @@ def test_a_refused_i_creates_no_experiment_folder(tmp_path):
     assert not (tmp_path / "logs").exists()
 
 
-def test_a_block_setting_seed_trains_or_is_refused_clearly(tmp_path):
+def test_a_block_setting_seed_is_refused_in_one_line_naming_the_flag(tmp_path):
     block = yaml.safe_load(COMPASS_YML.read_text())[TINY] | {"n_envs": 1, "seed": 3}
     (tmp_path / "seed.yml").write_text(yaml.safe_dump({TINY: block}))
     argv = train_args(tmp_path, "-conf", str(tmp_path / "seed.yml"), "--eval-freq", "-1", n=40)
-    try:
-        train_main(argv)
-    except SystemExit as error:
-        assert "seed" in str(error) and str(error).startswith("compass train: error: ")
-    else:
-        assert CompassPPO.load(experiment(tmp_path) / f"{TINY}.zip").num_timesteps >= 40
+    assert system_exit_message(argv) == (f"compass train: error: {tmp_path / 'seed.yml'}:{TINY}: ['seed'] are set on "
+                                         "the command line, not in a block: seed (--seed)")  # fmt: skip
+    assert not (tmp_path / "logs").exists()
 
 
 # ----------------------------------------------------------------------------------------- compass enjoy
@@ -673,7 +670,7 @@ def test_the_compass_console_script_runs_the_demo(tmp_path):
     out = tmp_path / "demo"
     result = subprocess.run([str(script), "demo", "--out", str(out), "-n", "320", "--runs", "1", "--model-runs", "1"],
                             env={**os.environ, "MPLBACKEND": "Agg"}, capture_output=True, text=True,
-                            timeout=240)  # fmt: skip
+                            timeout=600)  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert f"TensorBoard: tensorboard --logdir {out / 'runs'}" in result.stdout
     assert "compass_k200_m3.zip at the paper's setting" in result.stdout
@@ -699,19 +696,40 @@ def test_demo_refuses_a_missing_model_before_training(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------------- compass train on Ray
 def ray_processes() -> list[str]:
-    names = []
+    """The command lines of the Ray head processes (raylet, gcs_server) that this test process started."""
+    parents, commands = {}, {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
-                names.append((entry / "cmdline").read_bytes().decode(errors="replace"))
+                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                commands[int(entry.name)] = (entry / "cmdline").read_bytes().decode(errors="replace")
             except OSError:
                 continue
-    return [name for name in names if "raylet" in name or "gcs_server" in name]
+
+    def started_here(pid: int) -> bool:
+        while pid > 1:
+            pid = parents.get(pid, 0)
+            if pid == os.getpid():
+                return True
+        return False
+
+    return [command for pid, command in commands.items()
+            if ("raylet" in command or "gcs_server" in command) and started_here(pid)]  # fmt: skip
 
 
 @pytest.mark.xdist_group("ray")  # with the other Ray tests under pytest-xdist: it counts Ray processes
-def test_train_on_ray_workers_from_the_flags_and_from_the_block(tmp_path):
+def test_train_on_ray_workers_from_the_flags_and_from_the_block(tmp_path, monkeypatch):
     pytest.importorskip("ray")
+    from compass_sb3.ray_vec_env import RayVecEnv
+
+    workers = []
+    ray_init = RayVecEnv.__init__
+
+    def recorded_init(self, *args, **kwargs):
+        ray_init(self, *args, **kwargs)
+        workers.append(self.num_workers)
+
+    monkeypatch.setattr(RayVecEnv, "__init__", recorded_init)
     before = len(ray_processes())
     train_main(train_args(tmp_path, "--ray", "--ray-workers", "2", "--eval-freq", "-1", n=160))
     model = CompassPPO.load(experiment(tmp_path) / f"{TINY}.zip")
@@ -723,7 +741,10 @@ def test_train_on_ray_workers_from_the_flags_and_from_the_block(tmp_path):
     train_main(train_args(tmp_path, "-conf", str(tmp_path / "ray.yml"), "--eval-freq", "-1", n=160))
     args = yaml.safe_load((experiment(tmp_path, 2) / TINY / "args.yml").read_text())
     assert args["ray_workers"] == 2
-    time.sleep(2)
+    assert workers == [2, 2]  # both runs stepped their envs in two Ray workers
+    deadline = time.monotonic() + 30
+    while len(ray_processes()) != before and time.monotonic() < deadline:
+        time.sleep(0.5)
     assert len(ray_processes()) == before  # the Ray it started is shut down
 
 

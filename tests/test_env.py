@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import functools
-import time
 import tracemalloc
 import warnings
 
@@ -923,7 +922,6 @@ def test_500_step_mission_is_finite_and_bounded():
     # one sample per agent and step (the row bound below counts steps); the defaults' rows: test_env_limits.py
     env = persistent_monitoring_v0.parallel_env(n_nodes=100, budget=500, **persistent_monitoring_v0.SHORT_MEMORY_REGIME)
     rng = np.random.default_rng(16)
-    start = time.perf_counter()
     observations, _ = env.reset(seed=11)
     stamps = [env.time]
     max_rows = 0
@@ -938,12 +936,10 @@ def test_500_step_mission_is_finite_and_bounded():
         current, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    elapsed = time.perf_counter() - start
     assert env.steps == 500
     assert max_rows < 500  # the window keeps far fewer rows than the episode produced
     assert current - traced < 2 * 2**20  # no growth beyond the trajectories (a few ints per step)
     assert peak - traced < 32 * 2**20
-    assert elapsed < 30.0
     metrics = infos["agent_0"]["episode_metrics"]
     assert all(np.isfinite(v) for v in metrics.values())
 

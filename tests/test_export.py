@@ -1,6 +1,8 @@
 """compass export: the ONNX actor, run by onnxruntime, equals the torch policy on real observations of every size."""
 
 import json
+import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -279,26 +281,46 @@ def test_actor_reads_exactly_its_inputs(name):
             assert changed == reads, key
 
 
+def exit_line(argv: list[str]) -> str:
+    """The message ``compass export`` exits with, checked to be one line."""
+    with pytest.raises(SystemExit) as exited:
+        main(argv)
+    assert "\n" not in str(exited.value), exited.value
+    return str(exited.value)
+
+
 def test_errors_are_one_line(tmp_path):
     out = tmp_path / "policy.onnx"
-    with pytest.raises(SystemExit, match=r"^compass export: error: model_path: no such model file .*none\.zip$"):
-        main([str(tmp_path / "none.zip"), "--out", str(out)])
+    message = exit_line([str(tmp_path / "none.zip"), "--out", str(out)])
+    assert re.match(r"^compass export: error: model_path: no such model file .*none\.zip$", message)
     import gymnasium
     from stable_baselines3 import PPO
 
     PPO("MlpPolicy", gymnasium.make("CartPole-v1"), n_steps=8, batch_size=8).save(tmp_path / "cartpole.zip")
     # refused by the model-file check before anything is unpickled: its policy is not this plugin's
-    with pytest.raises(SystemExit, match=r"^compass export: error: model_path: .*cartpole\.zip: data entry 'policy_c"):
-        main([str(tmp_path / "cartpole.zip"), "--out", str(out)])
+    message = exit_line([str(tmp_path / "cartpole.zip"), "--out", str(out)])
+    assert re.match(r"^compass export: error: model_path: .*cartpole\.zip: data entry 'policy_c", message)
     fresh_model(**PER_AGENT).save(tmp_path / "per_agent.zip")
-    with pytest.raises(SystemExit, match=r"^compass export: error: agent_id must be an integer >= 0: the model has"):
-        main([str(tmp_path / "per_agent.zip"), "--out", str(out)])
-    with pytest.raises(SystemExit, match=r"^compass export: error: agent_id must be None: the model's agents share"):
-        main([str(SHIPPED), "--out", str(out), "--agent-id", "0"])
+    message = exit_line([str(tmp_path / "per_agent.zip"), "--out", str(out)])
+    assert message.startswith("compass export: error: agent_id must be an integer >= 0: the model has")
+    message = exit_line([str(SHIPPED), "--out", str(out), "--agent-id", "0"])
+    assert message.startswith("compass export: error: agent_id must be None: the model's agents share")
     assert sorted(path.name for path in tmp_path.iterdir()) == ["cartpole.zip", "per_agent.zip"]
 
 
-def test_written_atomically(shipped):
-    _, path = shipped
+def test_written_atomically(shipped, tmp_path, monkeypatch):
+    model, path = shipped
     assert [child.name for child in path.parent.iterdir()] == ["policy.onnx"]
     onnx.checker.check_model(onnx.load(path))
+    out = tmp_path / "policy.onnx"
+    shutil.copy(path, out)
+
+    def save_half_then_fail(program, destination):  # a save cut short: the disk filled, say
+        Path(destination).write_bytes(b"half an onnx file")
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(torch.onnx.ONNXProgram, "save", save_half_then_fail)
+    with pytest.raises(OSError, match="No space left"):
+        export_actor(model, out)
+    assert out.read_bytes() == path.read_bytes()  # the earlier export stands
+    assert [child.name for child in tmp_path.iterdir()] == ["policy.onnx"]  # no temporary left behind

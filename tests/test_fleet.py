@@ -16,6 +16,7 @@ from test_orphans import alive, descendants, wait_for
 
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3.envs import persistent_monitoring_v0
+from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS
 from compass_sb3.episode import ModelTeamPolicy, play_episode
 from compass_sb3.export import export_actor
 from compass_sb3.fleet import main, run_fleet
@@ -97,7 +98,7 @@ def test_fleet_metrics_equal_the_in_process_episode(policy_files):
     env = persistent_monitoring_v0.parallel_env(**TINY, track_metrics=True)
     expected = play_episode(env, ModelTeamPolicy(model, deterministic=True), 3).episode_metrics
     assert result.lost == {} and result.late == 0 and result.steps == TINY["budget"]
-    assert result.episode_metrics == {key: expected[key] for key in result.episode_metrics}
+    assert result.episode_metrics == {key: expected[key] for key in EPISODE_METRICS}
 
 
 @pytest.mark.slow

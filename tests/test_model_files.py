@@ -5,16 +5,16 @@ import json
 import pickle
 import shutil
 import zipfile
+from collections import deque
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 from compass_sb3 import CompassPPO
 from compass_sb3.envs import persistent_monitoring_v0
-from compass_sb3.manifest import MODELS_DIR, file_sha256, shipped_model
-from compass_sb3.model_files import load_model, rebuilt_entries
+from compass_sb3.manifest import MODELS_DIR, shipped_model
+from compass_sb3.model_files import SERIALIZED, load_model, read_data, rebuilt_entries
 
 SHIPPED = shipped_model("compass")
 
@@ -83,9 +83,22 @@ def test_the_shipped_model_loads_as_sb3_loads_it():
     assert safe.act(observations) == plain.act(observations)
 
 
-def test_every_pickled_entry_of_every_shipped_model_is_rebuilt():
+def test_every_pickled_entry_of_every_shipped_model_is_rebuilt_as_sb3_unpickles_it():
+    from stable_baselines3.common.save_util import load_from_zip_file
+
     for path in sorted(MODELS_DIR.glob("*.zip")):
-        assert rebuilt_entries(path), path
+        rebuilt = rebuilt_entries(path)
+        unpickled, _, _ = load_from_zip_file(path, device="cpu")  # SB3's own load (the shipped files are ours)
+        pickled = {key for key, entry in read_data(path).items() if isinstance(entry, dict) and SERIALIZED in entry}
+        assert set(rebuilt) == pickled, path
+        for key, value in rebuilt.items():
+            expected = unpickled[key]
+            if isinstance(value, deque):  # the episode statistics start afresh, with the saved length
+                assert value.maxlen == expected.maxlen and not value, (path, key)
+            elif callable(value) and not isinstance(value, type):  # a schedule
+                assert [value(p) for p in (1.0, 0.5, 0.0)] == pytest.approx([expected(p) for p in (1.0, 0.5, 0.0)])
+            else:
+                assert value == expected, (path, key)
 
 
 def test_a_linear_schedule_from_a_lin_config_is_rebuilt(tmp_path):
@@ -135,16 +148,19 @@ def test_files_that_are_no_models_get_one_line(tmp_path, content, match):
     else:
         with zipfile.ZipFile(path, "w") as archive:
             archive.writestr("other" if content is None else "data", content or b"")
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=match) as refused:
         load_model(path)
-    with pytest.raises(ValueError, match="no such model file"):
+    with pytest.raises(ValueError, match="no such model file") as missing:
         load_model(tmp_path / "missing.zip")
+    assert "\n" not in str(refused.value) and "\n" not in str(missing.value)
 
 
-def test_the_printed_sha256_is_the_manifests():
-    entry = json.loads((MODELS_DIR / "manifest.json").read_text())[0]
-    assert file_sha256(MODELS_DIR / entry["file"]) == entry["sha256"]
-    assert np.all([len(file_sha256(SHIPPED)) == 64])
+def test_compass_enjoy_prints_the_manifests_sha256(tmp_path, capsys):
+    from compass_sb3.enjoy import main
+
+    entry = next(e for e in json.loads((MODELS_DIR / "manifest.json").read_text()) if e["file"] == SHIPPED.name)
+    main(["-i", str(SHIPPED), "-n", "1", "-o", str(tmp_path), "--env-kwargs", "budget:2"])
+    assert f"model {SHIPPED} sha256 {entry['sha256']}" in capsys.readouterr().out.splitlines()
 
 
 def test_compass_export_refuses_a_crafted_file_without_running(tmp_path):

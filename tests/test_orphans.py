@@ -133,13 +133,35 @@ def test_sigkill_of_a_script_with_env_worker_processes_leaves_no_worker_behind(t
     assert_sigkill_leaves_no_orphan(main, lambda: main.stdout.readline().strip() == "ready", 2)  # two env workers
 
 
+# compass train, its learn() announced on stderr and its final save slowed, so that a second Ctrl-C surely comes while
+# the first one's save is under way.
+SLOW_SAVE_TRAIN = """
+import sys, time
+from compass_sb3 import CompassPPO
+from compass_sb3.cli import main
+
+learn, save = CompassPPO.learn, CompassPPO.save
+
+def announced_learn(self, *args, **kwargs):
+    print("learning", file=sys.stderr, flush=True)
+    return learn(self, *args, **kwargs)
+
+def slow_save(self, *args, **kwargs):
+    time.sleep(2)
+    return save(self, *args, **kwargs)
+
+CompassPPO.learn, CompassPPO.save = announced_learn, slow_save
+main(sys.argv[1:])
+"""
+
+
 def test_a_second_ctrl_c_of_compass_train_does_not_break_the_final_save(tmp_path):
     from compass_sb3 import CompassPPO
 
     env_id = "PersistentMonitoringTiny-v0"
-    command = [sys.executable, "-m", "compass_sb3.cli", "train", "--algo", "compass_ppo", "--env", env_id, "-conf",
+    command = [sys.executable, "-c", SLOW_SAVE_TRAIN, "train", "--algo", "compass_ppo", "--env", env_id, "-conf",
                str(Path(__file__).parent.parent / "zoo_configs" / "compass.yml"), "-f", str(tmp_path / "logs"),
-               "-n", "1000000", "--seed", "0", "--verbose", "0", "--num-cpus", "2"]  # fmt: skip
+               "-n", "1000000", "--seed", "0", "--verbose", "0", "--num-cpus", "2", "--eval-freq", "-1"]  # fmt: skip
 
     def default_sigint() -> None:  # a background shell starts its jobs with SIGINT ignored
         signal.signal(signal.SIGINT, signal.SIG_DFL)
@@ -147,15 +169,15 @@ def test_a_second_ctrl_c_of_compass_train_does_not_break_the_final_save(tmp_path
     main = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, preexec_fn=default_sigint)  # fmt: skip
     run = tmp_path / "logs" / "compass_ppo" / f"{env_id}_1"
+    lines = []
     try:
-        assert wait_for(lambda: (run / env_id / "args.yml").is_file(), 120), "training never started"
-        time.sleep(3)  # inside learn()
-        os.killpg(main.pid, signal.SIGINT)
-        lines = []
-        for line in main.stderr:  # a second Ctrl-C as soon as the first one's save begins
+        for line in main.stderr:
             lines.append(line)
-            if line.startswith("Interrupted: saving the model"):
+            if line.strip() == "learning":
+                time.sleep(1)  # a few rollouts in
                 os.killpg(main.pid, signal.SIGINT)
+            elif line.startswith("Interrupted: saving the model"):
+                os.killpg(main.pid, signal.SIGINT)  # the second Ctrl-C, during the (slowed) save
                 break
         assert main.wait(timeout=60) == 0, "".join(lines) + main.stderr.read()
         assert "Ctrl-C again: ignored while saving the model" in main.stderr.read()

@@ -27,11 +27,16 @@ def vec_env():
 
 
 @pytest.fixture(scope="module")
-def batch(vec_env):
-    """Observations of two env copies after a few steps: 2 teams of 3 agents, as the vec env lays them out."""
-    obs = vec_env.reset()
+def batch():
+    """Observations of two env copies after a few steps: 2 teams of 3 agents, as the vec env lays them out.
+
+    From a vec env of its own, so that the same episodes are read whichever tests ran before.
+    """
+    env = make_vec_env(2, SMALL, seed=0)
+    obs = env.reset()
     for _ in range(3):
-        obs, *_ = vec_env.step(np.array([np.flatnonzero(mask)[0] for mask in obs["action_mask"]]))
+        obs, *_ = env.step(np.array([np.flatnonzero(mask)[0] for mask in obs["action_mask"]]))
+    env.close()
     return obs_as_tensor(obs, "cpu")
 
 
@@ -214,11 +219,14 @@ def test_unknown_keyword_is_named(vec_env):
         CompassPolicy(vec_env.observation_space, vec_env.action_space, constant_lr, d_modle=64)
 
 
-def test_presence_embedding_marks_exactly_the_agents_nodes_at_every_step(vec_env):
+def test_the_policy_reads_the_envs_laplacian_encoding_width():
     from compass_sb3.envs.graph import LAPLACIAN_ENCODING_DIM as ENV_DIM
     from compass_sb3.policies.layout import LAPLACIAN_ENCODING_DIM as POLICY_DIM
 
     assert ENV_DIM == POLICY_DIM  # the policy reads the env's layout without importing the simulator
+
+
+def test_the_nearest_agent_distance_the_policy_reads_is_zero_exactly_at_the_agents_nodes(vec_env):
     obs = vec_env.reset()
     for _ in range(4):  # pooled presence is 0.5 on every second step (stride 2); the distance is exact
         tensors = obs_as_tensor(obs, "cpu")

@@ -136,10 +136,16 @@ def test_minibatch_samples_are_the_buffers_rows():
 
 
 def test_defaults_follow_the_paper_and_run_on_one_cpu_thread():
-    model = CompassPPO("CompassPolicy", make_vec_env(1, SMALL, seed=0), batch_size=10)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # whatever earlier tests left, the model must set one thread itself
+    try:
+        model = CompassPPO("CompassPolicy", make_vec_env(1, SMALL, seed=0), batch_size=10)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
     assert (model.gamma, model.gae_lambda, model.n_steps) == (0.99, 0.95, 100)
     assert model.clip_range(1.0) == 0.2 and model.lr_schedule(1.0) == pytest.approx(1e-4)
-    assert model.device.type == "cpu" and torch.get_num_threads() == 1
+    assert model.device.type == "cpu" and model.torch_threads == 1
 
 
 @pytest.mark.parametrize(
@@ -253,7 +259,7 @@ def test_act_with_distinct_destinations_sends_no_two_agents_to_one_node(determin
 
 
 def test_tensorboard_gets_team_statistics(tmp_path):
-    model = tiny_model(make_vec_env(2, SMALL, seed=0), tensorboard_log=str(tmp_path))
+    model = tiny_model(make_vec_env(2, SMALL, seed=0), tensorboard_log=str(tmp_path), curriculum_steps=50)
     model.learn(40)
     (run,) = tmp_path.iterdir()
     assert run.name == "CompassPPO_1"
@@ -264,7 +270,10 @@ def test_tensorboard_gets_team_statistics(tmp_path):
     expected |= {"compass/alpha_info", "compass/alpha_cov", "compass/alpha_path", "compass/avg_unc", "compass/jsd"}
     expected |= {"compass/rmse", "compass/min_visits", "compass/avg_visits", "rollout/ep_rew_mean", "train/value_loss"}
     assert expected <= tags
-    assert events.Scalars("compass/alpha_info")[-1].value < 3.0
+    logged = events.Scalars("compass/alpha_info")
+    assert len(logged) >= 1
+    for event in logged:  # the paper's alpha_info = 3.0 - 1.5 rho, rho the progress at the logged step
+        assert event.value == pytest.approx(3.0 - 1.5 * min(event.step / 50, 1.0), rel=1e-6), event.step
 
 
 def team_return(act, seeds, env_kwargs):

@@ -239,21 +239,20 @@ def test_an_actor_dead_at_reset_is_restarted_with_its_seed():
     ray_env.close()
 
 
-def test_compass_ppo_trains_on_the_ray_vec_env():
+def test_compass_ppo_trains_on_the_ray_vec_env_as_on_a_local_one():
     tiny = ENV_IDS["PersistentMonitoringTiny-v0"]
-    vec_env = make_vec_env(2, tiny, seed=0, backend="ray", num_workers=2)
-    model = CompassPPO(
-        "CompassPolicy",
-        vec_env,
-        n_steps=30,
-        batch_size=40,
-        n_epochs=1,
-        seed=0,
-        policy_kwargs=dict(d_model=32, n_heads=2),
-    )
-    model.learn(240)
-    assert model.num_timesteps == 240
-    vec_env.close()
+    trained = {}
+    for backend in ("ray", "local"):
+        vec_env = make_vec_env(2, tiny, seed=0, backend=backend, num_workers=2 if backend == "ray" else 1)
+        model = CompassPPO("CompassPolicy", vec_env, n_steps=30, batch_size=40, n_epochs=1, seed=0,
+                           policy_kwargs=dict(d_model=32, n_heads=2))  # fmt: skip
+        initial = {name: value.numpy().copy() for name, value in model.policy.state_dict().items()}
+        model.learn(240)
+        assert model.num_timesteps == 240
+        vec_env.close()
+        trained[backend] = {name: value.numpy() for name, value in model.policy.state_dict().items()}
+    assert any(not np.array_equal(initial[name], value) for name, value in trained["local"].items())  # it learned
+    assert_tree_equal(trained["ray"], trained["local"])  # the same episodes, so the same updates
 
 
 # ------------------------------------------------------------------------------------------ processes
@@ -376,9 +375,14 @@ def scaled_sum(values, scale=1):
     return scale * sum(values)
 
 
+def process_id():
+    return os.getpid()
+
+
 def test_ray_executor_runs_calls_as_ray_tasks():
     executor = RayExecutor()
     assert isinstance(executor, concurrent.futures.Executor)
+    assert executor.submit(process_id).result(timeout=120) != os.getpid()  # in a Ray worker, not here
     future = executor.submit(scaled_sum, [1, 2, 3], scale=2)
     assert isinstance(future, concurrent.futures.Future)
     assert future.result(timeout=120) == 12

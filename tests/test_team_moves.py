@@ -35,6 +35,9 @@ def test_deterministic_takes_the_most_likely_allowed_move():
 
 
 def test_an_agent_whose_moves_all_end_on_taken_nodes_keeps_its_own_distribution():
-    probabilities = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    probabilities = torch.tensor([[1.0, 0.0], [0.3, 0.7]])
     destinations = np.array([[7, 7], [7, 7]])  # agent 1 can only end on node 7, where agent 0 goes
-    assert draw_team_moves(probabilities, destinations, distinct=True) == [0, 1]
+    torch.manual_seed(0)
+    draws = np.array([draw_team_moves(probabilities, destinations, distinct=True) for _ in range(DRAWS)])
+    assert np.all(draws[:, 0] == 0)
+    assert [np.mean(draws[:, 1] == move) for move in range(2)] == pytest.approx([0.3, 0.7], abs=0.04)

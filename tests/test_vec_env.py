@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import assert_tree_equal
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecMonitor
 
@@ -49,11 +50,13 @@ def test_process_layout_does_not_change_the_episodes():
     for num_cpus in (0, 2):
         vec_env = make_vec_env(4, SMALL, seed=3, num_cpus=num_cpus)
         obs = vec_env.reset()
-        rewards = [run_episode(vec_env, obs)[1]]
-        runs.append((obs["node_graph"], np.concatenate(rewards)))
+        steps = [obs]
+        for _ in range(SMALL["budget"]):  # every step's observations, rewards, dones and infos
+            obs, rewards, dones, infos = vec_env.step(first_valid_actions(obs))
+            steps.append((obs, rewards, dones, infos))
+        runs.append(steps)
         vec_env.close()
-    np.testing.assert_array_equal(runs[0][0], runs[1][0])
-    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    assert_tree_equal(runs[0], runs[1])
 
 
 def test_seed_reproduces_and_unseeded_reset_moves_on():
@@ -247,8 +250,14 @@ def test_importing_the_vec_env_modules_does_not_import_ray():
 def test_sb3_ppo_trains_with_a_seed_on_it(num_cpus):
     # On a 3-node graph every move is valid, so SB3's unmasked PPO can act in it.
     tiny = dict(n_nodes=3, k_neighbors=2, n_agents=2, n_targets=1, budget=3)
-    vec_env = make_vec_env(2, tiny, num_cpus=num_cpus)
-    model = PPO("MultiInputPolicy", vec_env, n_steps=6, batch_size=12, n_epochs=1, seed=0, device="cpu")
-    model.learn(24)
-    assert model.num_timesteps == 24
-    vec_env.close()
+    trained = []
+    for _ in range(2):  # the same seed twice: the same parameters
+        vec_env = make_vec_env(2, tiny, num_cpus=num_cpus)
+        model = PPO("MultiInputPolicy", vec_env, n_steps=6, batch_size=12, n_epochs=1, seed=0, device="cpu")
+        initial = {name: value.numpy().copy() for name, value in model.policy.state_dict().items()}
+        model.learn(24)
+        assert model.num_timesteps == 24
+        vec_env.close()
+        trained.append({name: value.numpy() for name, value in model.policy.state_dict().items()})
+    assert any(not np.array_equal(initial[name], value) for name, value in trained[0].items())  # it learned
+    assert_tree_equal(trained[0], trained[1])

@@ -70,7 +70,6 @@ def test_every_shipped_file_has_the_three_registered_blocks():
 def test_the_default_config_is_the_packaged_compass_yml():
     default = build_parser().parse_args([]).conf_file
     assert default.is_file() and default.read_text() == COMPASS_YML.read_text()
-    assert load_hyperparameters(default, TINY).algo_kwargs == load_hyperparameters(COMPASS_YML, TINY).algo_kwargs
 
 
 @pytest.mark.parametrize("name, env_id", CONFIG_BLOCKS, ids=[f"{n}:{e}" for n, e in CONFIG_BLOCKS])

@@ -1,12 +1,13 @@
 """Model files checked before they are loaded: no pickled code of a file runs; the shipped ones match the manifest.
 
 An SB3 ``.zip`` keeps some attributes of the model as pickled Python (``:serialized:`` entries of its ``data``), which
-``PPO.load`` unpickles: a crafted entry runs any code. :func:`load_model` reads ``data`` as JSON, accepts only the
-entries a ``CompassPPO`` file holds (:data:`REBUILT_ENTRIES`), builds each of their values itself from the plain text
-beside the pickle (a space from its printed form, a schedule from its numbers, a class by name) and hands them to
-SB3 as ``custom_objects``, so SB3 unpickles nothing; any other pickled entry is refused, naming it. (SB3 loads the
-torch weights with ``weights_only=True``.) A file of ``models/`` listed in ``models/manifest.json`` must also have the
-listed SHA-256 and size.
+``PPO.load`` unpickles: a crafted entry runs any code. ``CompassPPO.load`` (unless told the file is trusted) and
+:func:`load_model` read ``data`` as JSON first (:func:`rebuilt_entries`), accept only the entries a ``CompassPPO``
+file holds (:data:`REBUILT_ENTRIES`), build each of their values from the plain text beside the pickle (a space from
+its printed form, a schedule from its numbers, a class by name) and hand them to SB3 as ``custom_objects``, so SB3
+unpickles nothing; any other pickled entry is refused, naming it. (SB3 loads the torch weights with
+``weights_only=True``.) A file of ``models/`` listed in ``models/manifest.json`` must also have the listed SHA-256
+and size.
 """
 
 from __future__ import annotations
@@ -35,20 +36,17 @@ SCHEDULE = re.compile(r"(ConstantSchedule|LinearSchedule)\((.*)\)")
 
 
 def load_model(path: str | Path, env: Any = None, device: str = "cpu", **kwargs: Any) -> Any:
-    """``CompassPPO.load`` of a file checked first: its pickled entries rebuilt, never unpickled.
+    """``CompassPPO.load`` (which checks the file: its pickled entries rebuilt, never unpickled), on the CPU.
 
     :param path: the ``.zip`` model file
     :param env: the env to attach (as ``CompassPPO.load``)
     :param device: torch device
-    :param kwargs: attributes to set on the loaded model (as ``CompassPPO.load``)
+    :param kwargs: constructor keywords to set on the loaded model (as ``CompassPPO.load``)
     :return: the model
     """
     from compass_sb3.ppo import CompassPPO
 
-    path = Path(path)
-    check_shipped(path)
-    custom_objects = rebuilt_entries(path)
-    return CompassPPO.load(path, env=env, device=device, custom_objects=custom_objects, **kwargs)
+    return CompassPPO.load(Path(path), env=env, device=device, **kwargs)
 
 
 def check_shipped(path: Path) -> None:
@@ -108,11 +106,17 @@ def _type_name(entry: dict[str, Any]) -> str:
 
 
 def _policy_class(entry: dict[str, Any], data: dict[str, Any]) -> type:
+    """CompassPolicy, or SB3's policy for Dict observations (``CompassPPO("MultiInputPolicy", ...)``)."""
+    from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+
     from compass_sb3.policies import CompassPolicy
 
-    if entry.get("__module__") != CompassPolicy.__module__:
-        raise ValueError(f"the policy is not CompassPolicy (module {entry.get('__module__')!r})")
-    return CompassPolicy
+    if entry.get("__module__") == CompassPolicy.__module__:
+        return CompassPolicy
+    sb3, module = MultiInputActorCriticPolicy, entry.get("__module__")
+    if module == sb3.__module__ and str(entry.get("__init__")).startswith(f"<function {sb3.__name__}."):
+        return sb3
+    raise ValueError(f"the policy is neither CompassPolicy nor SB3's {sb3.__name__} (module {module!r})")
 
 
 def _rollout_buffer_class(entry: dict[str, Any], data: dict[str, Any]) -> type:

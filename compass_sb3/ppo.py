@@ -40,6 +40,7 @@ from compass_sb3.buffers import TeamDictRolloutBuffer
 from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
+from compass_sb3.model_files import check_shipped, rebuilt_entries
 from compass_sb3.policies import CompassPolicy, ObservationLayout
 from compass_sb3.policies.layout import targets_from_node_features
 from compass_sb3.team_moves import draw_team_moves
@@ -118,6 +119,16 @@ def check_hyperparameters(values: dict[str, Any]) -> None:
         seed = values["seed"]
         require("seed", seed, seed is None or (is_integer(seed) and 0 <= seed <= MAX_SEED),
                 f"None or an integer in [0, {MAX_SEED}]")  # fmt: skip
+
+
+def constructor_keywords(algo: type[CompassPPO]) -> set[str]:
+    """The keywords ``algo(...)`` takes: its own and those its ``**kwargs`` hands to SB3's constructors."""
+    names: set[str] = set()
+    for klass in algo.__mro__:
+        if "__init__" in vars(klass) and klass is not object:
+            parameters = inspect.signature(vars(klass)["__init__"]).parameters.values()
+            names |= {p.name for p in parameters if p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)}
+    return names - {"self", "policy", "env", "_init_setup_model"}
 
 
 def check_keywords(algo: type[CompassPPO], keywords: dict[str, Any]) -> None:
@@ -374,6 +385,48 @@ class CompassPPO(PPO):
         whole = is_integer(total_timesteps) or (is_real(total_timesteps) and float(total_timesteps).is_integer())
         require("total_timesteps", total_timesteps, whole and total_timesteps >= 0, "a whole number >= 0 (1e6 too)")
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+
+    @classmethod
+    def load(  # type: ignore[override]  # SB3's load, with trusted
+        cls,
+        path: str | pathlib.Path,
+        env: GymEnv | None = None,
+        device: torch.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        trusted: bool = False,
+        **kwargs: Any,
+    ) -> CompassPPO:
+        """SB3's ``load``, the file checked first: its pickled entries are rebuilt from their text, never unpickled
+        (:mod:`compass_sb3.model_files`), so that a file from others runs no code; a file in ``models/`` must match
+        ``models/manifest.json``.
+
+        :param path: the ``.zip`` model file (".zip" may be left out, as in SB3)
+        :param env: the env to attach (SB3's)
+        :param device: torch device (SB3's)
+        :param custom_objects: values that replace the file's entries (SB3's)
+        :param print_system_info: print the system info saved with the model (SB3's)
+        :param force_reset: reset the env before the next ``learn`` (SB3's)
+        :param trusted: the file is trusted: SB3's own load, which unpickles its entries (and can run code)
+        :param kwargs: constructor keywords to set on the loaded model (a name that is none is refused)
+        """
+        require("trusted", trusted, isinstance(trusted, bool), "True or False")
+        keywords = constructor_keywords(cls)
+        unknown = sorted(set(kwargs) - keywords)
+        if unknown:
+            raise ValueError(f"load: {unknown} are not keywords of {cls.__name__} (see docs/policy.md)")
+        if not trusted:
+            if not isinstance(path, (str, os.PathLike)):
+                raise ValueError(f"path must be a file path (a file object cannot be checked), got "
+                                 f"{type(path).__name__}; trusted=True loads it unchecked")  # fmt: skip
+            path = pathlib.Path(path)
+            if not path.is_file() and path.with_name(path.name + ".zip").is_file():
+                path = path.with_name(path.name + ".zip")
+            check_shipped(path)
+            custom_objects = {**rebuilt_entries(path), **(custom_objects or {})}
+        return super().load(path, env=env, device=device, custom_objects=custom_objects,
+                            print_system_info=print_system_info, force_reset=force_reset, **kwargs)  # fmt: skip
 
     # ---------------------------------------------------------------------------------------- deployment
     def act(

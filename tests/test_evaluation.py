@@ -360,7 +360,7 @@ def bad_models(tmp_path_factory) -> dict[str, str]:
         (["--methods", "compass", "random", "--models", "compass={missing}"], "--models compass: no such file"),
         (["--methods", "compass", "--models", "compass={compass}", "--targets", "3"],
          "trained with 2 targets.*\\[3\\]"),
-        (["--methods", "compass", "--models", "compass={mlp}"], "the policy is not CompassPolicy"),
+        (["--methods", "compass", "--models", "compass={mlp}"], "MultiInputActorCriticPolicy, not a CompassPolicy"),
         (["--methods", "compass", "--models", "compass={corrupt}"], "zip"),
         (["--methods", "random", "--agents", "2", "40"], "n_agents must be .* got 40"),
         (["--methods", "random", "--budget", "0"], "budget must be"),

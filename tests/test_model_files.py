@@ -52,11 +52,25 @@ def crafted(source: Path, target: Path, key: str, marker: Path) -> Path:
 
 
 def test_the_crafted_file_would_run_code_under_a_plain_sb3_load(tmp_path):
-    # the threat is real: SB3's own load unpickles the entry (this is why load_model exists)
+    # the threat is real: SB3's own load (CompassPPO.load with trusted=True) unpickles the entry
     marker = tmp_path / "PWNED"
     path = crafted(SHIPPED, tmp_path / "crafted.zip", "something_extra", marker)
-    CompassPPO.load(path, device="cpu")
+    CompassPPO.load(path, device="cpu", trusted=True)
     assert marker.exists()
+
+
+def test_compass_ppo_load_refuses_the_crafted_file_without_running(tmp_path):
+    marker = tmp_path / "PWNED"
+    path = crafted(SHIPPED, tmp_path / "crafted.zip", "something_extra", marker)
+    with pytest.raises(ValueError, match=r"data entry 'something_extra' holds pickled Python"):
+        CompassPPO.load(path, device="cpu")
+    assert not marker.exists()
+
+
+def test_compass_ppo_load_refuses_a_keyword_it_does_not_take():
+    with pytest.raises(ValueError, match=r"^load: \['gama'\] are not keywords of CompassPPO"):
+        CompassPPO.load(SHIPPED, device="cpu", gama=0.5)
+    assert CompassPPO.load(SHIPPED, device="cpu", gamma=0.5).gamma == 0.5
 
 
 @pytest.mark.parametrize("key", ["something_extra", "observation_space", "policy_class"])
@@ -69,7 +83,7 @@ def test_a_crafted_serialized_entry_is_refused_without_running(tmp_path, key):
 
 
 def test_the_shipped_model_loads_as_sb3_loads_it():
-    safe, plain = load_model(SHIPPED), CompassPPO.load(SHIPPED, device="cpu")
+    safe, plain = load_model(SHIPPED), CompassPPO.load(SHIPPED, device="cpu", trusted=True)  # unpickled
     assert safe.observation_space == plain.observation_space and safe.action_space == plain.action_space
     assert type(safe.policy) is type(plain.policy) and type(safe.rollout_buffer) is type(plain.rollout_buffer)
     for progress in (1.0, 0.5, 0.0):
@@ -171,3 +185,13 @@ def test_compass_export_refuses_a_crafted_file_without_running(tmp_path):
     with pytest.raises(SystemExit, match=r"^compass export: error: .*data entry 'something_extra'"):
         main([str(path), "--out", str(out)])
     assert not marker.exists() and not out.exists()
+
+
+def test_a_model_with_sb3s_dict_policy_loads_checked(tmp_path):
+    from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+
+    from compass_sb3 import make_vec_env
+
+    vec_env = make_vec_env(1, dict(n_nodes=3, k_neighbors=2, n_agents=2, n_targets=1, budget=3), seed=0)
+    CompassPPO("MultiInputPolicy", vec_env, n_steps=4, batch_size=4).save(tmp_path / "mlp.zip")
+    assert type(CompassPPO.load(tmp_path / "mlp.zip", device="cpu").policy) is MultiInputActorCriticPolicy

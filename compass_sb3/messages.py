@@ -41,6 +41,32 @@ SAMPLE_BYTES = 3 * 8
 FIX_BYTES = 2 * 8
 MAX_UINT16 = 2**16 - 1
 MAX_UINT32 = 2**32 - 1
+# Where a position may lie: the mission area is the unit square (the env's nodes and targets lie in it), with one
+# side of margin for a detector's fix near its edge; a position far beyond is corrupt.
+POSITION_LIMITS = (-1.0, 2.0)
+
+
+def reading_problem(reading: SensorReading) -> str | None:
+    """What makes ``reading`` unfit to send or record, or None: arrays whose shapes disagree, detections that are
+    not bools, positions or times that are not finite, positions outside :data:`POSITION_LIMITS`, times that do not
+    increase."""
+    n_samples = len(reading.times)
+    detected = reading.detected
+    if reading.times.ndim != 1 or reading.xy.shape != (n_samples, 2) or detected.ndim != 2:
+        return f"xy must be (S, 2) and times (S,), got {reading.xy.shape} and {reading.times.shape}"
+    if detected.shape[0] != n_samples or reading.target_xy.shape != (*detected.shape, 2):
+        return f"detected must be (S, N) and target_xy (S, N, 2), got {detected.shape} and {reading.target_xy.shape}"
+    if detected.dtype != bool:
+        return f"detected must be bool, got {detected.dtype}"
+    positions = np.concatenate([reading.xy, reading.target_xy[detected]])
+    if not (np.isfinite(positions).all() and np.isfinite(reading.times).all()):
+        return "a position or time is not finite"
+    low, high = POSITION_LIMITS
+    if positions.size and not (low <= positions.min() and positions.max() <= high):
+        return f"positions must lie in [{low}, {high}] (the unit square with a margin)"
+    if np.any(np.diff(reading.times) <= 0):
+        return "sample times do not increase"
+    return None
 
 
 def mask_bytes(n_targets: int) -> int:
@@ -79,6 +105,9 @@ class MeasurementMessage:
                 raise ValueError(f"message {name} must be in [0, {high}], got {value}")
         if n_targets == 0:
             raise ValueError("message n_targets must be in [1, 65535], got 0")
+        problem = reading_problem(reading)
+        if problem is not None:
+            raise ValueError(f"message reading: {problem}")
         samples = np.column_stack([reading.xy, reading.times]).astype("<f8")
         masks = np.packbits(reading.detected, axis=1, bitorder="little")
         fixes = reading.target_xy[reading.detected].astype("<f8")
@@ -120,12 +149,10 @@ def decode(data: bytes | bytearray | memoryview) -> MeasurementMessage:
         expected = message_size(n_samples, n_targets, n_detections)
         raise _malformed(f"{len(data)} bytes, its counts need {expected}")
     fixes = np.frombuffer(data, "<f8", 2 * n_detections, fixed).reshape(n_detections, 2)
-    if not (np.isfinite(samples).all() and np.isfinite(fixes).all()):
-        raise _malformed("a position or time is not finite")
-    times = samples[:, 2].astype(float)
-    if np.any(np.diff(times) <= 0):
-        raise _malformed("sample times do not increase")
     target_xy = np.zeros((n_samples, n_targets, 2))
     target_xy[detected] = fixes
-    reading = SensorReading(samples[:, :2].astype(float), times, detected, target_xy)
+    reading = SensorReading(samples[:, :2].astype(float), samples[:, 2].astype(float), detected, target_xy)
+    problem = reading_problem(reading)
+    if problem is not None:
+        raise _malformed(problem)
     return MeasurementMessage(sender, step, node, reading)

@@ -46,8 +46,8 @@ from compass_sb3.envs.observation import (
     record_reading,
 )
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, parallel_env
-from compass_sb3.messages import MeasurementMessage, decode
-from compass_sb3.validation import is_real
+from compass_sb3.messages import MeasurementMessage, decode, reading_problem
+from compass_sb3.validation import is_integer, is_real, require
 
 Observation = dict[str, np.ndarray]
 # The metrics of the env that a belief has (the visits are the team's, counted by the simulator).
@@ -191,8 +191,14 @@ class OnboardAgent:
         """
         if step != self.step + 1:
             raise ValueError(f"step must be {self.step + 1} (the step after the last one measured), got {step}")
-        if not 0 <= node < self.graph.n_nodes:
-            raise ValueError(f"node must be a node of the graph, in [0, {self.graph.n_nodes - 1}], got {node}")
+        require("time", time, is_real(time) and time >= self.time, f"a number >= the last step's time ({self.time})")
+        require("node", node, is_integer(node) and 0 <= node < self.graph.n_nodes,
+                f"a node of the graph, an integer in [0, {self.graph.n_nodes - 1}]")  # fmt: skip
+        if not isinstance(reading, SensorReading):
+            raise ValueError(f"reading must be a SensorReading, got {type(reading).__name__}")
+        problem = reading_problem(reading)
+        if problem is not None:
+            raise ValueError(f"reading: {problem}")
         if reading.n_targets != self.settings.n_targets:
             raise ValueError(f"reading must cover {self.settings.n_targets} targets, got {reading.n_targets}")
         self.step, self.time, self.node, self.reading = step, float(time), int(node), reading
@@ -238,11 +244,16 @@ class OnboardAgent:
         received: dict[int, MeasurementMessage] = {}
         for message in messages:
             if not isinstance(message, MeasurementMessage):
-                message = decode(message)
+                message = decode(message)  # which checks the reading
+            elif (problem := reading_problem(message.reading)) is not None:
+                raise ValueError(f"message from robot {message.sender}: {problem}")
             if message.step != self.step or message.sender == self.agent_index or message.sender in received:
                 continue
             if not 0 <= message.sender < self.settings.n_agents:
                 raise ValueError(f"message from robot {message.sender}: the team has {self.settings.n_agents}")
+            if not 0 <= message.node < self.graph.n_nodes:  # checked before anything of the step is recorded
+                raise ValueError(f"message from robot {message.sender}: node {message.node} is not a node of the "
+                                 f"graph (0 to {self.graph.n_nodes - 1})")  # fmt: skip
             if message.reading.n_targets != self.settings.n_targets:
                 raise ValueError(f"message from robot {message.sender}: {message.reading.n_targets} targets, "
                                  f"this mission has {self.settings.n_targets}")  # fmt: skip

@@ -89,6 +89,7 @@ def malformed_messages():
     yield "a stray detection bit", replaced(data, masks_at, bytes([data[masks_at] | 0x80]))  # N = 4 < 8
     yield "a time not finite", replaced(data, HEADER.size + 16, struct.pack("<d", np.nan))
     yield "times out of order", replaced(data, HEADER.size + 24 + 16, struct.pack("<d", -1.0))
+    yield "a position far off the map", replaced(data, HEADER.size, struct.pack("<d", 1e300))
     yield "not bytes", "a string"
     assert n_targets == 4
 
@@ -115,3 +116,21 @@ def test_fields_outside_their_types_are_refused_when_encoding():
             MeasurementMessage(reading=reading, **fields).encode()
     with pytest.raises(ValueError, match="n_targets"):
         MeasurementMessage(0, 0, 0, SensorReading.empty(0)).encode()
+
+
+def test_readings_teammates_would_refuse_are_refused_when_encoding():
+    detected = np.array([[True], [False]])
+    fixes = np.array([[[0.5, 0.5]], [[0.0, 0.0]]])  # zero where not detected
+    good = SensorReading(np.array([[0.1, 0.2], [0.3, 0.4]]), np.array([1.0, 1.1]), detected, fixes)
+    assert decode(MeasurementMessage(0, 0, 0, good).encode()).reading.equals(good)
+    bad = {
+        "a position or time is not finite": SensorReading(np.array([[np.nan, 0.2], [0.3, 0.4]]), good.times,
+                                                          detected, good.target_xy),
+        r"positions must lie in \[-1.0, 2.0\]": SensorReading(good.xy, good.times, detected, 10 * fixes),
+        "sample times do not increase": SensorReading(good.xy, np.array([1.1, 1.0]), detected, good.target_xy),
+        "xy must be": SensorReading(good.xy, good.times[:1], detected, good.target_xy),
+        "detected must be bool": SensorReading(good.xy, good.times, detected.astype(float), good.target_xy),
+    }  # fmt: skip
+    for match, reading in bad.items():
+        with pytest.raises(ValueError, match=f"^message reading: {match}"):
+            MeasurementMessage(0, 0, 0, reading).encode()

@@ -205,13 +205,30 @@ def test_bad_inputs_are_refused(tiny_model):
         agent.measure(1, 0.0, 0, reading)
     with pytest.raises(ValueError, match="node"):
         agent.measure(0, 0.0, TINY["n_nodes"], reading)
+    for node in (1.5, True, np.float64(2.0)):
+        with pytest.raises(ValueError, match=r"^node must be a node of the graph, an integer in \[0, 29\]"):
+            agent.measure(0, 0.0, node, reading)
+    for time in (np.nan, np.inf, -1.0):
+        with pytest.raises(ValueError, match=r"^time must be a number >= the last step's time \(0.0\)"):
+            agent.measure(0, time, 0, reading)
     with pytest.raises(ValueError, match="targets"):
         agent.measure(0, 0.0, 0, SensorReading.empty(TINY["n_targets"] + 1))
+    nan_reading = SensorReading(np.full((1, 2), np.nan), np.zeros(1), np.zeros((1, 2), dtype=bool), np.zeros((1, 2, 2)))
+    with pytest.raises(ValueError, match="^reading: a position or time is not finite"):
+        agent.measure(0, 0.0, 0, nan_reading)
     agent.measure(0, 0.0, int(env.agent_nodes[0]), reading)
     with pytest.raises(ValueError, match="targets"):
         agent.decide([MeasurementMessage(1, 0, 0, SensorReading.empty(5))])
     with pytest.raises(ValueError, match="malformed measurement message"):
         agent.decide([b"\x01\x02"])
+    with pytest.raises(ValueError, match="^message from robot 1: a position or time is not finite"):
+        agent.decide([MeasurementMessage(1, 0, 0, nan_reading)])
+    # a teammate's node outside the graph: refused before anything of the step is recorded, so the robot goes on
+    off_graph = MeasurementMessage(1, 0, 999, SensorReading.empty(TINY["n_targets"])).encode()
+    with pytest.raises(ValueError, match=r"^message from robot 1: node 999 is not a node of the graph \(0 to 29\)"):
+        agent.decide([off_graph])
+    assert agent.teammate_nodes == {} and agent.belief.n_rows == 0
+    agent.decide([])
     with pytest.raises(ValueError, match="drop"):
         play_onboard_episode(tiny_model, 0, 1.5, **TINY)
     with pytest.raises(ValueError, match="n_targets"):

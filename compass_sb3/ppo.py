@@ -38,7 +38,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapp
 
 from compass_sb3.buffers import TeamDictRolloutBuffer
 from compass_sb3.curriculum import REWARD_TERMS, LinearCurriculum, TeamRewardWrapper
-from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, PAPER_FINAL_REWARD_WEIGHTS
+from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, MAX_REWARD_WEIGHT, PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
 from compass_sb3.model_files import check_shipped, rebuilt_entries
 from compass_sb3.policies import CompassPolicy, ObservationLayout
@@ -75,8 +75,12 @@ CHECKED_HYPERPARAMETERS = (
 )  # fmt: skip
 
 
-# SB3's keywords (of ``**kwargs``) that check_hyperparameters checks when they are given: SB3 takes any value of them.
-CHECKED_SB3_KEYWORDS = ("target_kl", "normalize_advantage", "seed")
+# SB3's keywords (of ``**kwargs``) that check_hyperparameters checks when they are given: SB3 takes any value of them
+# (or fails late, naming none).
+CHECKED_SB3_KEYWORDS = ("target_kl", "normalize_advantage", "seed", "clip_range_vf", "verbose", "tensorboard_log",
+                        "stats_window_size")  # fmt: skip
+# With the env's cap on each reward weight, rewards stay far inside float32 (the env's MAX_REWARD_WEIGHT).
+MAX_REWARD_SCALE = 1e6
 
 
 def check_hyperparameters(values: dict[str, Any]) -> None:
@@ -101,10 +105,12 @@ def check_hyperparameters(values: dict[str, Any]) -> None:
             "an integer >= 1")  # fmt: skip
     weights = values["reward_weights"]
     require("reward_weights", weights,
-            isinstance(weights, (list, tuple)) and len(weights) == 3 and all(is_real(w) and w >= 0 for w in weights),
-            "three numbers >= 0")  # fmt: skip
+            isinstance(weights, (list, tuple)) and len(weights) == 3
+            and all(is_real(w) and 0 <= w <= MAX_REWARD_WEIGHT for w in weights),
+            f"three numbers in [0, {MAX_REWARD_WEIGHT:g}]")  # fmt: skip
     reward_scale = values["reward_scale"]
-    require("reward_scale", reward_scale, is_real(reward_scale) and reward_scale > 0, "a number > 0")
+    require("reward_scale", reward_scale, is_real(reward_scale) and 0 < reward_scale <= MAX_REWARD_SCALE,
+            f"a number in (0, {MAX_REWARD_SCALE:g}]")  # fmt: skip
     threads = values["torch_threads"]
     require("torch_threads", threads, threads is None or (is_integer(threads) and threads >= 1),
             "None or an integer >= 1")  # fmt: skip
@@ -119,6 +125,19 @@ def check_hyperparameters(values: dict[str, Any]) -> None:
         seed = values["seed"]
         require("seed", seed, seed is None or (is_integer(seed) and 0 <= seed <= MAX_SEED),
                 f"None or an integer in [0, {MAX_SEED}]")  # fmt: skip
+    if "clip_range_vf" in values:
+        clip_vf = values["clip_range_vf"]
+        require("clip_range_vf", clip_vf, clip_vf is None or callable(clip_vf) or (is_real(clip_vf) and clip_vf > 0),
+                "None, a number > 0 or a schedule")  # fmt: skip
+    if "verbose" in values:
+        verbose = values["verbose"]
+        require("verbose", verbose, is_integer(verbose) and verbose in (0, 1, 2), "0, 1 or 2")
+    if "tensorboard_log" in values:
+        folder = values["tensorboard_log"]
+        require("tensorboard_log", folder, folder is None or isinstance(folder, (str, os.PathLike)), "None or a folder")
+    if "stats_window_size" in values:
+        window = values["stats_window_size"]
+        require("stats_window_size", window, is_integer(window) and window >= 1, "an integer >= 1")
 
 
 def constructor_keywords(algo: type[CompassPPO]) -> set[str]:
@@ -238,7 +257,8 @@ class CompassPPO(PPO):
 
     def _setup_model(self) -> None:
         # Here too, not only in __init__: ``load`` sets the saved values and its overrides after construction.
-        check_hyperparameters({name: getattr(self, name) for name in (*CHECKED_HYPERPARAMETERS, *CHECKED_SB3_KEYWORDS)})
+        checked = (*CHECKED_HYPERPARAMETERS, *CHECKED_SB3_KEYWORDS)
+        check_hyperparameters({name: getattr(self, name) for name in checked if hasattr(self, name)})
         if self.batch_size % self.team_size:
             raise ValueError(f"batch_size ({self.batch_size}) must be a multiple of M = {self.team_size}")
         if self.torch_threads is not None:
@@ -261,9 +281,14 @@ class CompassPPO(PPO):
         return TeamRewardWrapper(env, self.team_size, self._weights_at(0.0), self.reward_scale)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        team_size = self.team_size
         if not isinstance(env, TeamRewardWrapper):
             env = self._wrap_team_env(env)
-        super().set_env(env, force_reset=force_reset)
+        try:
+            super().set_env(env, force_reset=force_reset)
+        except (ValueError, AssertionError):  # SB3 refused the env: the model stays as it was
+            self.team_size = team_size
+            raise
 
     def save(
         self,
@@ -384,6 +409,8 @@ class CompassPPO(PPO):
         """SB3's ``learn``; TensorBoard runs are named ``CompassPPO_<n>``."""
         whole = is_integer(total_timesteps) or (is_real(total_timesteps) and float(total_timesteps).is_integer())
         require("total_timesteps", total_timesteps, whole and total_timesteps >= 0, "a whole number >= 0 (1e6 too)")
+        require("log_interval", log_interval, log_interval is None or (is_integer(log_interval) and log_interval >= 1),
+                "None or an integer >= 1")  # fmt: skip
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     @classmethod

@@ -34,7 +34,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from compass_sb3.process import limit_blas_threads
 from compass_sb3.ray_cluster import connect, import_ray, release
 from compass_sb3.validation import is_integer, is_real, require
-from compass_sb3.vec_env import CompassVecEnv, NextResetSettings, ParallelEnvFactory
+from compass_sb3.vec_env import CompassVecEnv, NextResetSettings, ParallelEnvFactory, checked_actions
 
 # Seconds a remote call may take before its actor counts as lost: far above a step or reset of the paper's setting
 # (16 copies at K = 200 step in tens of milliseconds), so that only a hung or unreachable actor reaches it.
@@ -232,7 +232,7 @@ class RayVecEnv(NextResetSettings, VecEnv):
         return observations
 
     def step_async(self, actions: np.ndarray) -> None:
-        actions = np.asarray(actions)
+        actions = checked_actions(actions, self._last_obs, self.num_envs)
         self._pending = [
             actor.step.remote(actions[start:stop])
             for actor, (start, stop) in zip(self.actors, self._bounds, strict=True)

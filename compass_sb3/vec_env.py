@@ -149,6 +149,25 @@ class _SeededMarkovVectorEnv(MarkovVectorEnv):
         return observations, rewards, terminations, truncations, infos
 
 
+def checked_actions(actions: Any, observations: Any, num_envs: int) -> np.ndarray:
+    """``actions`` as SB3 passes them, ``(num_envs,)`` integers, each a move that the last observations'
+    ``action_mask`` allows (when they hold one); else one ``ValueError`` line, before any env copy or worker process
+    sees them (a worker that meets a bad action dies)."""
+    array = np.asarray(actions)
+    if array.shape != (num_envs,) or array.dtype.kind not in "iu":
+        raise ValueError(f"actions must be {num_envs} integers (one per agent of every env copy), got an array of "
+                         f"shape {array.shape} and dtype {array.dtype}")  # fmt: skip
+    masks = observations.get("action_mask") if isinstance(observations, dict) else None
+    if masks is not None:
+        allowed = (array >= 0) & (array < masks.shape[1])
+        allowed[allowed] = masks[np.flatnonzero(allowed), array[allowed]] == 1
+        if not allowed.all():
+            i = int(np.flatnonzero(~allowed)[0])
+            raise ValueError(f"actions[{i}] = {int(array[i])} is not a move that agent's action_mask allows; "
+                             f"allowed: {np.flatnonzero(masks[i]).tolist()}")  # fmt: skip
+    return array
+
+
 def array_keys(space: spaces.Space) -> dict[str, np.dtype] | None:
     """The keys and dtypes of a Dict space of arrays (Box spaces only), or None for any other space."""
     if not isinstance(space, spaces.Dict):
@@ -235,6 +254,7 @@ class CompassVecEnv(NextResetSettings, VecEnv):
             _OPEN_WITH_WORKERS.add(self)
         self._next_seed: int | None = None
         self._next_options: dict | None = None
+        self._last_obs: VecEnvObs | None = None  # their action masks check the next actions
         super().__init__(self.n_env_copies * self.agents_per_env, observation_space, action_space)
 
     # ------------------------------------------------------------------------------------------ stepping
@@ -243,6 +263,7 @@ class CompassVecEnv(NextResetSettings, VecEnv):
         self._next_seed = None
         self._next_options = None
         self.reset_infos = self._flat_reset_infos(infos)
+        self._last_obs = observations
         return observations
 
     def _flat_reset_infos(self, infos: list) -> list[dict[str, Any]]:
@@ -255,7 +276,7 @@ class CompassVecEnv(NextResetSettings, VecEnv):
         return flat
 
     def step_async(self, actions: np.ndarray) -> None:
-        self.venv.step_async(actions)
+        self.venv.step_async(checked_actions(actions, self._last_obs, self.num_envs))
 
     def step_wait(self) -> VecEnvStepReturn:
         observations, rewards, terminations, truncations, raw_infos = self.venv.step_wait()
@@ -266,6 +287,7 @@ class CompassVecEnv(NextResetSettings, VecEnv):
         for i in np.flatnonzero(dones):
             infos[i]["TimeLimit.truncated"] = bool(truncations[i] and not terminations[i])
             self.reset_infos[i] = infos[i].pop(AUTO_RESET_INFO_KEY, {})
+        self._last_obs = observations
         return observations, np.asarray(rewards, dtype=np.float32), dones, infos
 
     def close(self) -> None:

@@ -173,6 +173,12 @@ def test_defaults_follow_the_paper_and_run_on_one_cpu_thread():
         (dict(target_kl=-1.0), "target_kl must be None or a number > 0, got -1.0"),
         (dict(normalize_advantage="yes"), "normalize_advantage must be True or False, got 'yes'"),
         (dict(seed=-1), "seed must be None or an integer in \\[0, 2147483646\\], got -1"),
+        (dict(reward_weights=(1e300, 1.0, 1.0)), "reward_weights must be three numbers in \\[0, 1e\\+06\\]"),
+        (dict(reward_scale=1e308), "reward_scale must be a number in \\(0, 1e\\+06\\]"),
+        (dict(clip_range_vf=-0.2), "clip_range_vf must be None, a number > 0 or a schedule, got -0.2"),
+        (dict(verbose=7), "verbose must be 0, 1 or 2, got 7"),
+        (dict(tensorboard_log=123), "tensorboard_log must be None or a folder, got 123"),
+        (dict(stats_window_size=0), "stats_window_size must be an integer >= 1, got 0"),
     ],
 )
 def test_bad_hyperparameters_fail_at_construction(kwargs, match):
@@ -187,9 +193,20 @@ def test_a_model_needs_an_env_and_learn_a_whole_number_of_steps():
     for bad in (-5, 2.5, "100"):
         with pytest.raises(ValueError, match=r"^total_timesteps must be a whole number >= 0"):
             model.learn(bad)
+    with pytest.raises(ValueError, match=r"^log_interval must be None or an integer >= 1, got 0"):
+        model.learn(10, log_interval=0)
     assert model.num_timesteps == 0
     model.learn(float(model.n_steps * model.n_envs))  # 1e6-style counts are whole numbers too
     assert model.num_timesteps == model.n_steps * model.n_envs
+
+
+def test_an_env_that_set_env_refuses_leaves_the_model_as_it_was():
+    model = tiny_model(make_vec_env(3, SMALL, seed=0))  # 3 teams of 2 agents
+    other = make_vec_env(2, {**SMALL, "n_agents": 3}, seed=0)  # as many agents, in 2 teams of 3
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        model.set_env(other)
+    assert model.team_size == SMALL["n_agents"]
+    model.learn(model.n_steps * model.n_envs)  # and it still trains on its own env
 
 
 def test_values_given_on_load_are_checked_too(tmp_path):

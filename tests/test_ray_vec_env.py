@@ -19,6 +19,7 @@ import time
 import numpy as np
 import pytest
 from conftest import assert_tree_equal
+from threadpoolctl import threadpool_limits
 
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3.envs import persistent_monitoring_v0
@@ -61,6 +62,14 @@ def assert_same_step(ray_result, local_result):
 
 
 # ------------------------------------------------------------------------------------------ equality
+@pytest.fixture(autouse=True)
+def one_blas_thread():
+    """The in-process envs on one BLAS thread, as the Ray workers run theirs (a sum over threads may differ in its
+    last bit); without it the equality held only when an earlier test had left the limit in place."""
+    with threadpool_limits(1, user_api="blas"):
+        yield
+
+
 @pytest.mark.parametrize("num_workers", [1, 2])
 @pytest.mark.parametrize(
     "env_kwargs",

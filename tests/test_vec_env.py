@@ -261,3 +261,24 @@ def test_sb3_ppo_trains_with_a_seed_on_it(num_cpus):
         trained.append({name: value.numpy() for name, value in model.policy.state_dict().items()})
     assert any(not np.array_equal(initial[name], value) for name, value in trained[0].items())  # it learned
     assert_tree_equal(trained[0], trained[1])
+
+
+def test_bad_actions_are_refused_in_one_line_before_the_copies_see_them(num_cpus):
+    vec_env = make_vec_env(2, SMALL, seed=0, num_cpus=num_cpus)  # 2 copies x 2 agents
+    obs = vec_env.reset()
+    good = first_valid_actions(obs)
+    masked_out = np.flatnonzero(obs["action_mask"][1] == 0)
+    assert len(masked_out)  # a move agent 1 may not make
+    bad = {
+        r"^actions must be 4 integers .* got an array of shape \(8,\)": np.zeros(8, dtype=np.int64),
+        r"^actions must be 4 integers .* got an array of shape \(3,\)": good[:3],
+        r"^actions must be 4 integers .* shape \(4,\) and dtype float64": good.astype(float),
+        r"^actions\[1\] = .* is not a move that agent.s action_mask": np.array([good[0], masked_out[0], *good[2:]]),
+        r"^actions\[2\] = 99 is not a move": np.array([*good[:2], 99, good[3]]),
+    }  # fmt: skip
+    for match, actions in bad.items():
+        with pytest.raises(ValueError, match=match) as error:
+            vec_env.step(actions)
+        assert "\n" not in str(error.value)
+    vec_env.step(good)  # nothing changed: the copies (and their worker processes) step on
+    vec_env.close()

@@ -26,6 +26,7 @@ from scipy.sparse.csgraph import shortest_path
 
 from compass_sb3.episode import Observations, TeamPolicy
 from compass_sb3.policies.layout import targets_from_node_features
+from compass_sb3.validation import MAX_SEED, is_integer, require
 
 # Bids decay with path distance on this scale (about two edges at K = 200): a near, fairly uncertain target beats
 # a far, very uncertain one.
@@ -68,6 +69,26 @@ class ObservedGraph:
         return int(candidates[np.argmin(edge + self.distances[hops, goal])])
 
 
+def episode_graph(observations: Observations) -> ObservedGraph:
+    """The graph of an episode's first observations (``reset``); ``ValueError`` if they hold no agent."""
+    if not observations:
+        raise ValueError("reset: observations holds no agent (give the env's reset() observations)")
+    return ObservedGraph.from_observation(next(iter(observations.values())))
+
+
+def check_graph(policy: TeamPolicy, observations: Observations) -> ObservedGraph:
+    """The graph ``policy`` read at its ``reset``, if ``observations`` are of it; else one error line."""
+    graph: ObservedGraph | None = getattr(policy, "graph", None)
+    name = type(policy).__name__
+    if graph is None:
+        raise RuntimeError(f"{name}.act() before reset(); call reset(observations) at each episode's start")
+    n_nodes = len(next(iter(observations.values()))["node_graph"]) if observations else 0
+    if n_nodes != len(graph.positions):
+        raise ValueError(f"{name}.act: the observations' graph has {n_nodes} nodes, the one reset() read "
+                         f"{len(graph.positions)}; call reset(observations) at each episode's start")  # fmt: skip
+    return graph
+
+
 class RandomPolicy(TeamPolicy):
     """A uniform valid neighbour for every agent, every step.
 
@@ -81,6 +102,8 @@ class RandomPolicy(TeamPolicy):
 
     @staticmethod
     def _generator(seed: int | None) -> np.random.Generator:
+        require("seed", seed, seed is None or (is_integer(seed) and 0 <= seed <= MAX_SEED),
+                f"None or an integer in [0, {MAX_SEED}]")  # fmt: skip
         return np.random.default_rng(None if seed is None else [seed, RANDOM_POLICY_STREAM])
 
     def reset(self, observations: Observations, seed: int | None = None) -> None:
@@ -126,9 +149,8 @@ class CoveragePolicy(TeamPolicy):
 
     def reset(self, observations: Observations, seed: int | None = None) -> None:
         """Build the tour of the episode's graph and give each agent the segment it reaches fastest."""
+        self.graph = episode_graph(observations)
         agents = list(observations)
-        first = observations[agents[0]]
-        self.graph = ObservedGraph.from_observation(first)
         tour = coverage_tour(self.graph.distances)
         segments = np.array_split(tour, len(agents))
         starts = np.array([int(obs["agent_node"][0]) for obs in observations.values()])
@@ -160,6 +182,7 @@ class CoveragePolicy(TeamPolicy):
 
     def act(self, observations: Observations) -> dict[str, int]:
         """One hop of each agent towards its next waypoint on its segment."""
+        check_graph(self, observations)
         actions = {}
         for agent, obs in observations.items():
             node = int(obs["agent_node"][0])
@@ -176,7 +199,7 @@ class AuctionPolicy(TeamPolicy):
 
     def reset(self, observations: Observations, seed: int | None = None) -> None:
         """Read the episode's graph; no goals yet."""
-        self.graph = ObservedGraph.from_observation(next(iter(observations.values())))
+        self.graph = episode_graph(observations)
         self.goals: dict[str, int] = {}
 
     def target_goals(self, newest: np.ndarray) -> np.ndarray:
@@ -231,6 +254,7 @@ class AuctionPolicy(TeamPolicy):
 
     def act(self, observations: Observations) -> dict[str, int]:
         """Auction the goals again, then one hop of each agent towards its goal."""
+        check_graph(self, observations)
         self.goals = self.assign(observations)
         actions = {}
         for agent, obs in observations.items():

@@ -160,6 +160,10 @@ def export_actor(
     :param out_path: the ``.onnx`` file to write
     :param agent_id: the agent whose network a per-agent model (``share_parameters=False``) exports; None otherwise
     """
+    if not isinstance(model, (BaseAlgorithm, str, os.PathLike)):
+        raise ValueError(f"model must be a CompassPPO model or the path of its .zip, got {type(model).__name__}")
+    if not isinstance(out_path, (str, os.PathLike)) or Path(out_path).is_dir():
+        raise ValueError(f"out_path must be the path of the .onnx file to write (not a folder), got {out_path!r}")
     policy = compass_policy(model)
     network = network_index(policy, agent_id)
     actor = actor_module(policy, network)
@@ -189,10 +193,9 @@ def export_actor(
     assert program is not None  # dynamo=True returns the ONNXProgram
     program.model.metadata_props[METADATA_POLICY] = json.dumps(policy_switches(policy), sort_keys=True)
     program.model.metadata_props[METADATA_NETWORK] = "shared" if policy.share_parameters else str(network)
-    out_path = Path(out_path)
-    with atomic_path(out_path) as tmp:
+    with atomic_path(Path(out_path)) as tmp:
         program.save(tmp)
-    return out_path
+    return Path(out_path)
 
 
 def policy_switches(policy: CompassPolicy) -> dict[str, Any]:

@@ -23,11 +23,12 @@ import os
 import pathlib
 import warnings
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any, cast
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -473,6 +474,9 @@ class CompassPPO(PPO):
             (ours, not in the paper; see :mod:`compass_sb3.team_moves`)
         :return: each agent's move
         """
+        require("deterministic", deterministic, isinstance(deterministic, bool), "True or False")
+        require("distinct_destinations", distinct_destinations, isinstance(distinct_destinations, bool),
+                "True or False")  # fmt: skip
         self._check_act_observations(observations)
         agents = list(observations)
         stacked = {key: np.stack([observations[agent][key] for agent in agents]) for key in observations[agents[0]]}
@@ -491,13 +495,35 @@ class CompassPPO(PPO):
         return {agent: int(action) for agent, action in zip(agents, actions, strict=True)}
 
     def _check_act_observations(self, observations: dict[str, dict[str, np.ndarray]]) -> None:
-        """Refuse observations the network cannot read: none, or a target count or history the model was not
-        trained on (the graph and the team may differ from training, these two may not)."""
+        """Refuse observations the network cannot read: none, not the env's dict of observation dicts, arrays of
+        other ranks or of different shapes between agents, an agent with no allowed move, or a target count or
+        history the model was not trained on (the graph and the team may differ from training, these two may not)."""
+        if not isinstance(observations, Mapping):
+            raise ValueError("act: observations must be the env's dict of one observation dict per agent, got "
+                             f"{type(observations).__name__}")  # fmt: skip
         if not observations:
             raise ValueError("act: observations holds no agent (the episode is over once env.agents is empty)")
+        assert isinstance(self.observation_space, spaces.Dict)  # CompassPPO's envs give Dict observations
+        first = next(iter(observations))
+        for agent, observation in observations.items():
+            if not isinstance(observation, Mapping):
+                raise ValueError(f"act: observations must map each agent to its observation dict (the env's), but "
+                                 f"{agent!r} maps to a {type(observation).__name__}")  # fmt: skip
+            for key, space in self.observation_space.spaces.items():
+                value, rank = observation.get(key), len(space.shape or ())
+                if not isinstance(value, np.ndarray) or value.ndim != rank:
+                    got = f"shape {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
+                    raise ValueError(f"act: {key} of {agent} must be an array of {rank} dimensions (the env's), "
+                                     f"got {got}")  # fmt: skip
+                first_shape = observations[first][key].shape
+                if value.shape != first_shape:
+                    raise ValueError(f"act: {key} of {agent} is {value.shape}, of {first} {first_shape} (the agents of "
+                                     "one env have equal shapes)")  # fmt: skip
+            if not observation["action_mask"].any():
+                raise ValueError(f"act: the action_mask of {agent} allows no move")
         if not isinstance(self.policy, CompassPolicy):
             return  # SB3's own policies read fixed shapes and check them themselves
-        history = next(iter(observations.values()))["node_history"]
+        history = observations[first]["node_history"]
         layout = self.policy.layout
         n_slots, n_targets = history.shape[-2], targets_from_node_features(history.shape[-1])
         if (n_slots, n_targets) != (layout.n_slots, layout.n_targets):

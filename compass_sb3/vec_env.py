@@ -31,7 +31,7 @@ from __future__ import annotations
 import atexit
 import functools
 import weakref
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -229,6 +229,9 @@ class CompassVecEnv(NextResetSettings, VecEnv):
             raise ValueError(f"env_fns must hold at least one constructor, got {len(env_fns)}")
         require("num_cpus", num_cpus, is_integer(num_cpus) and num_cpus >= 0, "an integer >= 0")
         probe = env_fns[0]()
+        if not isinstance(probe, ParallelEnv):
+            raise ValueError(f"env_fns must build PettingZoo ParallelEnvs (persistent_monitoring_v0.parallel_env), "
+                             f"got a {type(probe).__name__}")  # fmt: skip
         self.n_env_copies = len(env_fns)
         self.agents_per_env = len(probe.possible_agents)
         self.num_cpus = min(num_cpus, self.n_env_copies)
@@ -348,6 +351,9 @@ def make_vec_env(
     """
     require("n_envs", n_envs, is_integer(n_envs) and n_envs >= 1, "an integer >= 1")
     require("backend", backend, is_choice(backend, VEC_ENV_BACKENDS), f"one of {VEC_ENV_BACKENDS}")
+    require("env_kwargs", env_kwargs, env_kwargs is None or isinstance(env_kwargs, Mapping),
+            "None or a dict of the env's keywords")  # fmt: skip
+    require("env_fn", env_fn, callable(env_fn), "a constructor of a PettingZoo ParallelEnv")
     env_fns = [functools.partial(env_fn, **(env_kwargs or {})) for _ in range(n_envs)]
     vec_env: CompassVecEnv | RayVecEnv
     if backend == "ray":

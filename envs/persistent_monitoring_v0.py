@@ -478,8 +478,9 @@ class PersistentMonitoringEnv(ParallelEnv, EzPickle):
 
     # ------------------------------------------------------------------------------------------------- API
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[Observations, Infos]:
+        require("seed", seed, seed is None or (is_integer(seed) and seed >= 0), "None or an integer >= 0")
         if seed is not None or self._np_random is None:
-            self._np_random, _ = seeding.np_random(seed)
+            self._np_random, _ = seeding.np_random(None if seed is None else int(seed))
         rng = self._np_random
         self._has_episode = False
         self.agents = self.possible_agents[:]

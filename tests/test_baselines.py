@@ -330,3 +330,26 @@ def test_random_baseline_does_not_reuse_the_env_numbers():
     observations, _ = env.reset(seed=seed)
     policy.reset(observations, seed=seed)
     assert policy.rng.random() != np.random.default_rng(seed).random()
+
+
+def test_bad_calls_get_one_line_naming_what_to_do():
+    observations, _ = make_env().reset(seed=0)
+    other, _ = make_env(n_nodes=40).reset(seed=0)
+    for seed in (-1, 1.5, "x", True):
+        with pytest.raises(ValueError, match=r"^seed must be None or an integer in \[0, 2147483646\]"):
+            RandomPolicy(seed)
+    for policy in (CoveragePolicy(), AuctionPolicy()):
+        name = type(policy).__name__
+        with pytest.raises(RuntimeError, match=rf"^{name}.act\(\) before reset\(\)"):
+            policy.act(observations)
+        with pytest.raises(ValueError, match="^reset: observations holds no agent"):
+            policy.reset({})
+        policy.reset(observations)
+        with pytest.raises(ValueError, match=rf"^{name}.act: the observations' graph has 40 nodes, the one reset"):
+            policy.act(other)
+        assert set(policy.act(observations)) == set(observations)  # still playing its own episode
+    from compass_sb3.evaluation import make_team_policy
+
+    for method in ("bogus", "random:x"):
+        with pytest.raises(ValueError, match=rf"^method must be a heuristic .* or a learned method, got '{method}'"):
+            make_team_policy(method, None)

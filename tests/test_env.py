@@ -142,6 +142,14 @@ def test_same_seed_gives_identical_episodes():
     assert_tree_equal(run_episode(a, seed=7), episode_a)
 
 
+def test_a_numpy_integer_seed_is_that_seed_and_bad_seeds_are_refused():
+    a, b = make_env(), make_env()
+    assert_tree_equal(run_episode(a, seed=np.int64(7)), run_episode(b, seed=7))
+    for seed in (-1, True, 1.5, "7"):
+        with pytest.raises(ValueError, match=r"^seed must be None or an integer >= 0, got"):
+            a.reset(seed=seed)
+
+
 def test_different_seeds_give_different_episodes():
     a, b = make_env(), make_env()
     episode_a, episode_b = run_episode(a, seed=1), run_episode(b, seed=2)

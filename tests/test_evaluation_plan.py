@@ -97,6 +97,14 @@ def test_plan_runs_gives_common_random_numbers_and_more_runs_at_the_default_sett
         (dict(distinct_destinations=True, env_kwargs={"communication": "none"}), "do not communicate"),
         (dict(distinct_destinations=True, methods=["stamp_star_no_communication"],
               models={"stamp_star_no_communication": "s.zip"}), "the agents of ['stamp_star_no_communication'] do"),
+        # the Python API's types (the command line gives lists and dicts)
+        (dict(nodes=200), "nodes must be a list, got 200"),
+        (dict(methods="random"), "methods must be a list, got 'random'"),
+        (dict(models=["compass=c.zip"]), "models must be a dict, got ['compass=c.zip']"),
+        (dict(env_kwargs="k_neighbors=6"), "env_kwargs must be a dict, got 'k_neighbors=6'"),
+        (dict(out=5), "out must be a folder path, got 5"),
+        (dict(std="no"), "std must be True or False, got 'no'"),
+        (dict(default_setting=200), "default_setting must be None or (K, M), got 200"),
     ],
     ids=lambda value: None if isinstance(value, dict) else re.sub(r"\W+", "-", value)[:40],
 )  # fmt: skip

@@ -308,6 +308,16 @@ def test_errors_are_one_line(tmp_path):
     assert sorted(path.name for path in tmp_path.iterdir()) == ["cartpole.zip", "per_agent.zip"]
 
 
+def test_export_actor_refuses_a_folder_or_no_model_before_exporting(shipped, tmp_path):
+    model, _ = shipped
+    with pytest.raises(ValueError, match=r"^out_path must be the path of the .onnx file to write \(not a folder\)"):
+        export_actor(model, tmp_path)
+    for wrong in (None, 123, model.policy):
+        with pytest.raises(ValueError, match=r"^model must be a CompassPPO model or the path of its .zip, got"):
+            export_actor(wrong, tmp_path / "policy.onnx")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_written_atomically(shipped, tmp_path, monkeypatch):
     model, path = shipped
     assert [child.name for child in path.parent.iterdir()] == ["policy.onnx"]

@@ -261,6 +261,31 @@ def test_act_moves_every_agent_of_a_pettingzoo_env():
         observations, *_ = env.step(actions)
 
 
+def test_act_refuses_what_is_not_an_envs_observations_in_one_line():
+    model = tiny_model(make_vec_env(1, SMALL, seed=0))
+    observations, _ = persistent_monitoring_v0.parallel_env(**SMALL).reset(seed=3)
+    own = observations["agent_0"]
+    bad = {
+        "^act: observations must be the env's dict of one observation dict per agent, got list": [own],
+        "^act: observations must map each agent to its observation dict .* 'node_history' maps to a ndarray": own,
+        "^act: action_mask of agent_0 must be an array of 1 dimensions .* got NoneType": {
+            "agent_0": {key: value for key, value in own.items() if key != "action_mask"}},
+        "^act: node_history of agent_0 must be an array of 3 dimensions .* got shape \\(1, ": {
+            "agent_0": {**own, "node_history": own["node_history"][None]}},
+        "^act: the action_mask of agent_1 allows no move": {
+            **observations, "agent_1": {**observations["agent_1"], "action_mask": np.zeros_like(own["action_mask"])}},
+        "^act: node_graph of agent_1 is .* of agent_0": {
+            **observations, "agent_1": {**observations["agent_1"], "node_graph": own["node_graph"][:-1]}},
+    }  # fmt: skip
+    for match, given in bad.items():
+        with pytest.raises(ValueError, match=match):
+            model.act(given)
+    with pytest.raises(ValueError, match="^deterministic must be True or False, got 'no'"):
+        model.act(observations, deterministic="no")
+    with pytest.raises(ValueError, match="^distinct_destinations must be True or False, got 1"):
+        model.act(observations, distinct_destinations=1)
+
+
 @pytest.mark.parametrize("deterministic", [True, False])
 def test_act_with_distinct_destinations_sends_no_two_agents_to_one_node(deterministic):
     model = tiny_model(make_vec_env(1, SMALL, seed=0))

@@ -282,3 +282,12 @@ def test_bad_actions_are_refused_in_one_line_before_the_copies_see_them(num_cpus
         assert "\n" not in str(error.value)
     vec_env.step(good)  # nothing changed: the copies (and their worker processes) step on
     vec_env.close()
+
+
+def test_make_vec_env_refuses_what_builds_no_parallel_env():
+    with pytest.raises(ValueError, match="^env_kwargs must be None or a dict of the env's keywords, got 'n_nodes=30'"):
+        make_vec_env(1, "n_nodes=30")
+    with pytest.raises(ValueError, match="^env_fn must be a constructor of a PettingZoo ParallelEnv, got 'x'"):
+        make_vec_env(1, SMALL, env_fn="x")
+    with pytest.raises(ValueError, match="^env_fns must build PettingZoo ParallelEnvs .* got a OrderEnforcingWrapper"):
+        make_vec_env(1, SMALL, env_fn=persistent_monitoring_v0.env)  # the AEC env

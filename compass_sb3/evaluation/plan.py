@@ -8,7 +8,8 @@ builds one with keywords (the defaults are the paper's evaluation) and calls
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import os
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -85,8 +86,23 @@ class EvaluationPlan:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("methods", "nodes", "agents"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
+        for name in ("methods", "nodes", "agents"):  # a str or an int is no list of them (a str would be its letters)
+            value = getattr(self, name)
+            if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+                raise ValueError(f"{name} must be a list, got {value!r}")
+            object.__setattr__(self, name, tuple(value))
+        for name in ("models", "env_kwargs"):
+            if not isinstance(getattr(self, name), Mapping):
+                raise ValueError(f"{name} must be a dict, got {getattr(self, name)!r}")
+        if not isinstance(self.out, (str, os.PathLike)):
+            raise ValueError(f"out must be a folder path, got {self.out!r}")
+        for name in ("distinct_destinations", "std", "progress"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.default_setting is not None and (
+            isinstance(self.default_setting, (str, bytes)) or not isinstance(self.default_setting, Iterable)
+        ):
+            raise ValueError(f"default_setting must be None or (K, M), got {self.default_setting!r}")
         given = self.default_setting
         object.__setattr__(self, "default_setting", _default_setting(self.nodes, self.agents) if given is None
                            else tuple(given))  # fmt: skip

@@ -14,7 +14,7 @@ import numpy as np
 
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, parallel_env
 from compass_sb3.episode import ModelTeamPolicy, Observations, TeamPolicy, play_episode
-from compass_sb3.evaluation.methods import base_method, is_learned, method_env_kwargs
+from compass_sb3.evaluation.methods import is_learned, method_env_kwargs
 
 # The columns of runs.csv: a run's keys, its seed, the env's EPISODE_METRICS, the team return, the time per team
 # decision and Avg Unc at every step.
@@ -107,7 +107,9 @@ def make_team_policy(method: str, model_path: str | None, distinct_destinations:
     if not is_learned(method):
         from compass_sb3.baselines import HEURISTICS
 
-        return HEURISTICS[base_method(method)]()
+        if method not in HEURISTICS:  # a heuristic has no variants (METHOD:TAG names another model of a learned one)
+            raise ValueError(f"method must be a heuristic {sorted(HEURISTICS)} or a learned method, got {method!r}")
+        return HEURISTICS[method]()
     if model_path is None:
         raise ValueError(f"{method} is a learned method: it needs a model file")
     return SeededModelTeamPolicy(load_model(model_path), distinct_destinations=distinct_destinations)

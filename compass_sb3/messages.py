@@ -101,8 +101,8 @@ class MeasurementMessage:
         for name, value, high in (("sender", self.sender, MAX_UINT16), ("step", self.step, MAX_UINT32),
                                   ("node", self.node, MAX_UINT16), ("n_samples", n_samples, MAX_UINT16),
                                   ("n_targets", n_targets, MAX_UINT16)):  # fmt: skip
-            if not 0 <= value <= high:
-                raise ValueError(f"message {name} must be in [0, {high}], got {value}")
+            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and 0 <= value <= high):
+                raise ValueError(f"message {name} must be an integer in [0, {high}], got {value!r}")
         if n_targets == 0:
             raise ValueError("message n_targets must be in [1, 65535], got 0")
         problem = reading_problem(reading)

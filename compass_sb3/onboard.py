@@ -26,6 +26,7 @@ loss is what :func:`play_onboard_episode` measures (``drop``).
 
 from __future__ import annotations
 
+import operator
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -47,6 +48,7 @@ from compass_sb3.envs.observation import (
 )
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, parallel_env
 from compass_sb3.messages import MeasurementMessage, decode, reading_problem
+from compass_sb3.policies.layout import targets_from_node_features
 from compass_sb3.validation import is_integer, is_real, require
 
 Observation = dict[str, np.ndarray]
@@ -80,6 +82,7 @@ class OnnxPolicy:
         self.threads = threads
         if not self.path.is_file():
             raise ValueError(f"policy: no such ONNX file {self.path}")
+        require("threads", threads, is_integer(threads) and threads >= 1, "an integer >= 1")
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -129,6 +132,23 @@ def load_policy(source: Any) -> MovePolicy:
     raise ValueError(f"policy: a file, a model with act() or a callable, got {type(source).__name__}")
 
 
+def check_policy_fits(policy: MovePolicy, settings: ObservationSettings) -> None:
+    """Refuse, at construction, an exported actor or a model that reads another number of targets or history slots
+    than ``settings`` give (the first decision would fail with onnxruntime's or torch's error)."""
+    slots, n_targets = settings.history // settings.pool_stride, settings.n_targets
+    if isinstance(policy, OnnxPolicy):
+        shape = next(node.shape for node in policy.session.get_inputs() if node.name == "node_history")
+        read = (shape[2], targets_from_node_features(shape[3])) if all(isinstance(d, int) for d in shape[2:]) else None
+    elif isinstance(policy, ModelPolicy) and hasattr(getattr(policy.model, "policy", None), "layout"):
+        layout = policy.model.policy.layout
+        read = (layout.n_slots, layout.n_targets)
+    else:
+        return  # a callable of the user's: it reads what it reads
+    if read is not None and read != (slots, n_targets):
+        raise ValueError(f"policy reads {read[1]} targets and {read[0]} history slots, the mission gives {n_targets} "
+                         f"and {slots} (set n_targets, history and pool_stride as in training)")  # fmt: skip
+
+
 def observation_settings(n_nodes: int, n_agents: int, **env_kwargs: Any) -> ObservationSettings:
     """The observation settings of ``persistent_monitoring_v0(n_nodes, n_agents, **env_kwargs)``: the env checks the
     keywords and fills in its defaults (it is built once for that, and not reset)."""
@@ -159,12 +179,18 @@ class OnboardAgent:
     """
 
     def __init__(self, graph: Graph, agent_index: int, policy: Any, settings: ObservationSettings) -> None:
-        n_agents = settings.n_agents
-        if not (isinstance(agent_index, (int, np.integer)) and 0 <= agent_index < n_agents):
+        n_agents = settings.n_agents if isinstance(settings, ObservationSettings) else 0
+        if not (is_integer(agent_index) and 0 <= agent_index < n_agents):
             raise ValueError(f"agent_index must be an integer in [0, n_agents - 1] = [0, {n_agents - 1}]")
+        if not isinstance(graph, Graph):
+            raise ValueError(f"graph must be the mission's Graph (env.graph), got {type(graph).__name__}")
+        if not isinstance(settings, ObservationSettings):
+            raise ValueError("settings must be the env's ObservationSettings (env.observation_settings() or "
+                             f"observation_settings(...)), got {type(settings).__name__}")  # fmt: skip
         self.graph = graph
         self.agent_index = int(agent_index)
         self.policy = load_policy(policy)
+        check_policy_fits(self.policy, settings)
         self.settings = settings
         self.belief = settings.new_belief()
         self.belief.set_query_points(graph.positions)
@@ -233,7 +259,11 @@ class OnboardAgent:
     def decide(self, messages: Iterable[MeasurementMessage | bytes] = ()) -> Waypoint:
         """Record this step's measurements, observe (:meth:`observe`) and choose the next waypoint."""
         observation = self.observe(messages)
-        action = int(self.policy(observation))
+        chosen = self.policy(observation)
+        try:
+            action = operator.index(chosen)  # an int, a numpy integer, a 0-d integer tensor; not "2" or 1.7
+        except TypeError:
+            raise RuntimeError(f"the policy returned {chosen!r}, not the index of a move") from None
         if not (0 <= action < self.graph.neighbors.shape[1] and self.graph.neighbor_mask[self.node, action]):
             raise RuntimeError(f"the policy chose move {action}, not a valid move from node {self.node}")
         destination = int(self.graph.neighbors[self.node, action])
@@ -241,6 +271,8 @@ class OnboardAgent:
         return Waypoint(action, destination, (float(x), float(y)))
 
     def _this_steps_messages(self, messages: Iterable[MeasurementMessage | bytes]) -> list[MeasurementMessage]:
+        if isinstance(messages, (bytes, bytearray, memoryview, MeasurementMessage)):
+            raise ValueError(f"messages must be a list of the teammates' messages, got one {type(messages).__name__}")
         received: dict[int, MeasurementMessage] = {}
         for message in messages:
             if not isinstance(message, MeasurementMessage):

@@ -240,3 +240,38 @@ def test_a_model_policy_acts_for_one_agent(tiny_model):
     observations, _ = env.reset(seed=0)
     policy = ModelPolicy(tiny_model)
     assert {name: policy(obs) for name, obs in observations.items()} == tiny_model.act(observations)
+
+
+def test_a_policy_for_other_targets_or_history_is_refused_at_construction(tiny_model, tmp_path):
+    from compass_sb3.export import export_actor
+    from compass_sb3.onboard import OnnxPolicy
+
+    onnx_path = export_actor(tiny_model, tmp_path / "tiny.onnx")  # trained with 2 targets, 4 history slots
+    other = persistent_monitoring_v0.parallel_env(**{**TINY, "n_targets": 3})
+    other.reset(seed=0)
+    for policy in (OnnxPolicy(onnx_path), tiny_model):
+        with pytest.raises(ValueError, match=r"^policy reads 2 targets and 4 history slots, the mission gives 3 and 4"):
+            OnboardAgent(other.graph, 0, policy, other.observation_settings())
+    with pytest.raises(ValueError, match=r"^threads must be an integer >= 1, got -3"):
+        OnnxPolicy(onnx_path, threads=-3)
+    with pytest.raises(ValueError, match=r"^agent_index must be an integer"):
+        OnboardAgent(other.graph, True, tiny_model, other.observation_settings())
+    with pytest.raises(ValueError, match=r"^graph must be the mission's Graph"):
+        OnboardAgent(None, 0, tiny_model, other.observation_settings())
+
+
+def test_a_policy_must_return_a_move_index_and_decide_a_list_of_messages(tiny_model):
+    env = persistent_monitoring_v0.parallel_env(**TINY)
+    env.reset(seed=0)
+    reading = env.sensor_readings()["agent_0"]
+    for returned in ("2", 1.7):
+        agent = OnboardAgent(env.graph, 0, lambda observation, r=returned: r, env.observation_settings())
+        message = agent.measure(0, 0.0, int(env.agent_nodes[0]), reading)
+        with pytest.raises(RuntimeError, match=rf"^the policy returned {returned!r}, not the index of a move"):
+            agent.decide([])
+    agent = OnboardAgent(env.graph, 0, tiny_model, env.observation_settings())
+    agent.measure(0, 0.0, int(env.agent_nodes[0]), reading)
+    with pytest.raises(ValueError, match="^messages must be a list of the teammates' messages, got one bytes"):
+        agent.decide(message.encode())
+    with pytest.raises(ValueError, match=r"^message sender must be an integer in \[0, 65535\], got 1.5"):
+        MeasurementMessage(1.5, 0, 0, reading).encode()

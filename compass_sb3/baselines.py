@@ -70,23 +70,33 @@ class ObservedGraph:
 
 
 def episode_graph(observations: Observations) -> ObservedGraph:
-    """The graph of an episode's first observations (``reset``); ``ValueError`` if they hold no agent."""
+    """The graph of an episode's first observations (``reset``); ``ValueError`` if they hold no agent.
+
+    :param observations: the env's observations, one entry per agent
+    """
     if not observations:
-        raise ValueError("reset: observations holds no agent (give the env's reset() observations)")
+        raise ValueError("observations holds no agent (give the env's reset() or step() observations)")
     return ObservedGraph.from_observation(next(iter(observations.values())))
 
 
-def check_graph(policy: TeamPolicy, observations: Observations) -> ObservedGraph:
-    """The graph ``policy`` read at its ``reset``, if ``observations`` are of it; else one error line."""
+def check_graph(policy: TeamPolicy, observations: Observations) -> None:
+    """Refuse, in one line, ``act`` before ``reset`` or on observations of another graph than ``reset`` read.
+
+    :param policy: a baseline that read its graph at ``reset`` (its ``graph``)
+    :param observations: the observations ``act`` was given
+    """
     graph: ObservedGraph | None = getattr(policy, "graph", None)
     name = type(policy).__name__
     if graph is None:
         raise RuntimeError(f"{name}.act() before reset(); call reset(observations) at each episode's start")
-    n_nodes = len(next(iter(observations.values()))["node_graph"]) if observations else 0
-    if n_nodes != len(graph.positions):
-        raise ValueError(f"{name}.act: the observations' graph has {n_nodes} nodes, the one reset() read "
-                         f"{len(graph.positions)}; call reset(observations) at each episode's start")  # fmt: skip
-    return graph
+    if not observations:
+        raise ValueError(f"{name}.act: observations holds no agent (give the env's step() observations)")
+    positions = next(iter(observations.values()))["node_graph"][:, :2].astype(np.float64)
+    if not np.array_equal(positions, graph.positions):
+        raise ValueError(
+            f"{name}.act: the observations' graph ({len(positions)} nodes) is not the one reset() "
+            f"read ({len(graph.positions)} nodes); call reset(observations) at each episode's start"
+        )
 
 
 class RandomPolicy(TeamPolicy):

@@ -163,7 +163,8 @@ def export_actor(
     if not isinstance(model, (BaseAlgorithm, str, os.PathLike)):
         raise ValueError(f"model must be a CompassPPO model or the path of its .zip, got {type(model).__name__}")
     if not isinstance(out_path, (str, os.PathLike)) or Path(out_path).is_dir():
-        raise ValueError(f"out_path must be the path of the .onnx file to write (not a folder), got {out_path!r}")
+        shown = os.fspath(out_path) if isinstance(out_path, os.PathLike) else out_path
+        raise ValueError(f"out_path (--out) must be the path of the .onnx file to write (not a folder), got {shown!r}")
     policy = compass_policy(model)
     network = network_index(policy, agent_id)
     actor = actor_module(policy, network)

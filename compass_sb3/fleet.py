@@ -199,7 +199,9 @@ def _robot_loop(config: RobotConfig, context: Any) -> None:
         expected = {j for j in teammates if live[j]}
         inbox = _collect(subscriber, pending, sensed.step, expected, config.bus_timeout_s)
         lost_here = {sender for sender in inbox if message_dropped(config.seed, m, sender, sensed.step, config.drop)}
-        kept = [data for sender, data in inbox.items() if sender in teammates and sender not in lost_here]
+        # a message this robot cannot record (a node off its graph, say) is lost like a dropped one
+        kept = [data for sender, data in inbox.items() if sender in teammates and sender not in lost_here
+                and agent.message_problem(decode(data)) is None]  # fmt: skip
         waypoint = agent.decide(kept)
         missing = len(expected.difference(inbox))
         control.send_multipart([MOVE, WAYPOINT.pack(sensed.step, waypoint.action, missing)])

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from compass_sb3.envs.observation import SensorReading
+from compass_sb3.validation import is_integer
 
 VERSION = 1
 # version, sender, step, node, n_targets, n_samples
@@ -47,12 +48,19 @@ POSITION_LIMITS = (-1.0, 2.0)
 
 
 def reading_problem(reading: SensorReading) -> str | None:
-    """What makes ``reading`` unfit to send or record, or None: arrays whose shapes disagree, detections that are
-    not bools, positions or times that are not finite, positions outside :data:`POSITION_LIMITS`, times that do not
-    increase."""
-    n_samples = len(reading.times)
+    """What makes ``reading`` unfit to send or record, or None: fields that are not arrays, arrays whose shapes
+    disagree, detections that are not bools, positions or times that are not finite, positions outside
+    :data:`POSITION_LIMITS`, times that do not increase.
+
+    :param reading: one robot's samples of a step
+    """
+    fields = {name: getattr(reading, name) for name in ("xy", "times", "detected", "target_xy")}
+    not_arrays = [name for name, value in fields.items() if not isinstance(value, np.ndarray)]
+    if not_arrays:
+        return f"{not_arrays} must be numpy arrays"
     detected = reading.detected
-    if reading.times.ndim != 1 or reading.xy.shape != (n_samples, 2) or detected.ndim != 2:
+    n_samples = len(reading.times) if reading.times.ndim == 1 else -1
+    if n_samples < 0 or reading.xy.shape != (n_samples, 2) or detected.ndim != 2:
         return f"xy must be (S, 2) and times (S,), got {reading.xy.shape} and {reading.times.shape}"
     if detected.shape[0] != n_samples or reading.target_xy.shape != (*detected.shape, 2):
         return f"detected must be (S, N) and target_xy (S, N, 2), got {detected.shape} and {reading.target_xy.shape}"
@@ -94,20 +102,29 @@ class MeasurementMessage:
     node: int
     reading: SensorReading
 
-    def encode(self) -> bytes:
-        """The version-1 record (module docstring); ``ValueError`` for a field outside its type's range."""
-        reading = self.reading
-        n_samples, n_targets = reading.detected.shape
+    def problem(self) -> str | None:
+        """What makes this message unfit to send or record, or None: a header field that is no integer of its
+        type's range (:func:`reading_problem` for the reading)."""
+        problem = reading_problem(self.reading)
+        if problem is not None:
+            return f"reading: {problem}"
+        n_samples, n_targets = self.reading.detected.shape
         for name, value, high in (("sender", self.sender, MAX_UINT16), ("step", self.step, MAX_UINT32),
                                   ("node", self.node, MAX_UINT16), ("n_samples", n_samples, MAX_UINT16),
                                   ("n_targets", n_targets, MAX_UINT16)):  # fmt: skip
-            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and 0 <= value <= high):
-                raise ValueError(f"message {name} must be an integer in [0, {high}], got {value!r}")
+            if not (is_integer(value) and 0 <= value <= high):
+                return f"{name} must be an integer in [0, {high}], got {value!r}"
         if n_targets == 0:
-            raise ValueError("message n_targets must be in [1, 65535], got 0")
-        problem = reading_problem(reading)
+            return "n_targets must be in [1, 65535], got 0"
+        return None
+
+    def encode(self) -> bytes:
+        """The version-1 record (module docstring); ``ValueError`` for a message unfit to send (:meth:`problem`)."""
+        problem = self.problem()
         if problem is not None:
-            raise ValueError(f"message reading: {problem}")
+            raise ValueError(f"message {problem}")
+        reading = self.reading
+        n_samples, n_targets = reading.detected.shape
         samples = np.column_stack([reading.xy, reading.times]).astype("<f8")
         masks = np.packbits(reading.detected, axis=1, bitorder="little")
         fixes = reading.target_xy[reading.detected].astype("<f8")

@@ -13,13 +13,14 @@ and size.
 from __future__ import annotations
 
 import ast
+import io
 import json
 import re
 import zipfile
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 from gymnasium import spaces
@@ -60,42 +61,56 @@ def check_shipped(path: Path) -> None:
     raise ValueError(f"{path}: a file in {MODELS_DIR} that models/manifest.json does not list; refusing to load it")
 
 
-def read_data(path: Path) -> dict[str, Any]:
-    """The ``data`` JSON of an SB3 model file."""
-    if not path.is_file():
+def read_data(path: Path | IO[bytes] | io.BufferedIOBase) -> dict[str, Any]:
+    """The ``data`` JSON of an SB3 model file (or of a binary file object of one, rewound after reading)."""
+    if isinstance(path, Path) and not path.is_file():
         raise ValueError(f"{path}: no such model file")
+    name = _name(path)
     try:
         with zipfile.ZipFile(path) as archive:
             text = archive.read("data")
+        if not isinstance(path, Path):
+            path.seek(0)
     except zipfile.BadZipFile:
-        raise ValueError(f"{path}: not a model file (not a zip archive)") from None
+        raise ValueError(f"{name}: not a model file (not a zip archive)") from None
     except KeyError:
-        raise ValueError(f"{path}: not an SB3 model file (no 'data' entry)") from None
+        raise ValueError(f"{name}: not an SB3 model file (no 'data' entry)") from None
     try:
         data = json.loads(text)
     except ValueError:
-        raise ValueError(f"{path}: its 'data' entry is not JSON") from None
+        raise ValueError(f"{name}: its 'data' entry is not JSON") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: its 'data' entry is not a JSON object")
+        raise ValueError(f"{name}: its 'data' entry is not a JSON object")
     return data
 
 
-def rebuilt_entries(path: Path) -> dict[str, Any]:
-    """A value for every pickled entry of the file's ``data``, built without unpickling; unexpected ones refused."""
+def rebuilt_entries(path: Path | IO[bytes] | io.BufferedIOBase, replaced: Collection[str] = ()) -> dict[str, Any]:
+    """A value for every pickled entry of the file's ``data``, built without unpickling; unexpected ones refused.
+
+    :param path: the model file, or a binary file object of it (read from its start, then rewound)
+    :param replaced: entries the caller replaces (SB3's ``custom_objects``): neither built nor refused
+    """
     data = read_data(path)
     values = {}
     for key, entry in data.items():
-        if not (isinstance(entry, dict) and SERIALIZED in entry):
+        if not (isinstance(entry, dict) and SERIALIZED in entry) or key in replaced:
             continue
         build = REBUILT_ENTRIES.get(key)
         if build is None:
-            raise ValueError(f"{path}: data entry {key!r} holds pickled Python ({entry.get(':type:')}), which "
-                             "compass_sb3 does not load (it could run code)")  # fmt: skip
+            raise ValueError(
+                f"{_name(path)}: data entry {key!r} holds pickled Python ({entry.get(':type:')}), which "
+                "compass_sb3 does not load (it could run code; trusted=True loads a file you trust)"
+            )
         try:
             values[key] = build(entry, data)
         except (ValueError, KeyError, SyntaxError, TypeError) as error:
-            raise ValueError(f"{path}: data entry {key!r} is not what a CompassPPO file holds: {error}") from None
+            raise ValueError(f"{_name(path)}: data entry {key!r} is not what a CompassPPO file holds: {error} "
+                             "(trusted=True loads a file you trust)") from None  # fmt: skip
     return values
+
+
+def _name(source: Path | IO[bytes] | io.BufferedIOBase) -> str:
+    return str(source) if isinstance(source, Path) else str(getattr(source, "name", "the model file object"))
 
 
 def _type_name(entry: dict[str, Any]) -> str:

@@ -134,10 +134,16 @@ def load_policy(source: Any) -> MovePolicy:
 
 def check_policy_fits(policy: MovePolicy, settings: ObservationSettings) -> None:
     """Refuse, at construction, an exported actor or a model that reads another number of targets or history slots
-    than ``settings`` give (the first decision would fail with onnxruntime's or torch's error)."""
-    slots, n_targets = settings.history // settings.pool_stride, settings.n_targets
+    than ``settings`` give (the first decision would fail with onnxruntime's or torch's error).
+
+    :param policy: the agent's policy (:func:`load_policy`); a callable of the user's is not checked
+    :param settings: the mission's observation settings
+    """
+    slots, n_targets = settings.n_slots, settings.n_targets
     if isinstance(policy, OnnxPolicy):
-        shape = next(node.shape for node in policy.session.get_inputs() if node.name == "node_history")
+        shape = next((node.shape for node in policy.session.get_inputs() if node.name == "node_history"), None)
+        if shape is None:
+            raise ValueError(f"policy: {policy.path} has no node_history input: not an actor that compass export wrote")
         read = (shape[2], targets_from_node_features(shape[3])) if all(isinstance(d, int) for d in shape[2:]) else None
     elif isinstance(policy, ModelPolicy) and hasattr(getattr(policy.model, "policy", None), "layout"):
         layout = policy.model.policy.layout
@@ -179,14 +185,14 @@ class OnboardAgent:
     """
 
     def __init__(self, graph: Graph, agent_index: int, policy: Any, settings: ObservationSettings) -> None:
-        n_agents = settings.n_agents if isinstance(settings, ObservationSettings) else 0
-        if not (is_integer(agent_index) and 0 <= agent_index < n_agents):
-            raise ValueError(f"agent_index must be an integer in [0, n_agents - 1] = [0, {n_agents - 1}]")
         if not isinstance(graph, Graph):
             raise ValueError(f"graph must be the mission's Graph (env.graph), got {type(graph).__name__}")
         if not isinstance(settings, ObservationSettings):
             raise ValueError("settings must be the env's ObservationSettings (env.observation_settings() or "
                              f"observation_settings(...)), got {type(settings).__name__}")  # fmt: skip
+        n_agents = settings.n_agents
+        if not (is_integer(agent_index) and 0 <= agent_index < n_agents):
+            raise ValueError(f"agent_index must be an integer in [0, n_agents - 1] = [0, {n_agents - 1}]")
         self.graph = graph
         self.agent_index = int(agent_index)
         self.policy = load_policy(policy)
@@ -270,25 +276,38 @@ class OnboardAgent:
         x, y = self.graph.positions[destination]
         return Waypoint(action, destination, (float(x), float(y)))
 
+    def message_problem(self, message: MeasurementMessage) -> str | None:
+        """Why this robot cannot record a teammate's message, or None: a field unfit to send
+        (:meth:`MeasurementMessage.problem`), a sender outside the team, another target count, a node outside the
+        graph.
+
+        :param message: the decoded message
+        """
+        problem = message.problem()
+        if problem is not None:
+            return problem
+        if not 0 <= message.sender < self.settings.n_agents:
+            return f"the team has {self.settings.n_agents} robots"
+        if message.reading.n_targets != self.settings.n_targets:
+            return f"{message.reading.n_targets} targets, this mission has {self.settings.n_targets}"
+        if not 0 <= message.node < self.graph.n_nodes:
+            return f"node {message.node} is not a node of the graph (0 to {self.graph.n_nodes - 1})"
+        return None
+
     def _this_steps_messages(self, messages: Iterable[MeasurementMessage | bytes]) -> list[MeasurementMessage]:
+        """This step's teammates' messages, one per sender; one that cannot be recorded is refused before anything
+        of the step is recorded."""
         if isinstance(messages, (bytes, bytearray, memoryview, MeasurementMessage)):
             raise ValueError(f"messages must be a list of the teammates' messages, got one {type(messages).__name__}")
         received: dict[int, MeasurementMessage] = {}
         for message in messages:
             if not isinstance(message, MeasurementMessage):
-                message = decode(message)  # which checks the reading
-            elif (problem := reading_problem(message.reading)) is not None:
-                raise ValueError(f"message from robot {message.sender}: {problem}")
+                message = decode(message)
             if message.step != self.step or message.sender == self.agent_index or message.sender in received:
                 continue
-            if not 0 <= message.sender < self.settings.n_agents:
-                raise ValueError(f"message from robot {message.sender}: the team has {self.settings.n_agents}")
-            if not 0 <= message.node < self.graph.n_nodes:  # checked before anything of the step is recorded
-                raise ValueError(f"message from robot {message.sender}: node {message.node} is not a node of the "
-                                 f"graph (0 to {self.graph.n_nodes - 1})")  # fmt: skip
-            if message.reading.n_targets != self.settings.n_targets:
-                raise ValueError(f"message from robot {message.sender}: {message.reading.n_targets} targets, "
-                                 f"this mission has {self.settings.n_targets}")  # fmt: skip
+            problem = self.message_problem(message)
+            if problem is not None:
+                raise ValueError(f"message from robot {message.sender}: {problem}")
             received[message.sender] = message
         return list(received.values())
 

@@ -45,7 +45,7 @@ from compass_sb3.model_files import check_shipped, rebuilt_entries
 from compass_sb3.policies import CompassPolicy, ObservationLayout
 from compass_sb3.policies.layout import targets_from_node_features
 from compass_sb3.team_moves import draw_team_moves
-from compass_sb3.validation import MAX_SEED, is_integer, is_real, require
+from compass_sb3.validation import MAX_SEED, is_bool, is_integer, is_real, require
 
 # Team episodes whose statistics are averaged in the logs (SB3's ep_info_buffer keeps 100 too).
 STATS_WINDOW = 100
@@ -80,6 +80,8 @@ CHECKED_HYPERPARAMETERS = (
 # (or fails late, naming none).
 CHECKED_SB3_KEYWORDS = ("target_kl", "normalize_advantage", "seed", "clip_range_vf", "verbose", "tensorboard_log",
                         "stats_window_size")  # fmt: skip
+# Constructor keywords that SB3 reads only while building (no attribute of that name): load cannot change them.
+CONSTRUCTION_ONLY_KEYWORDS = ("monitor_wrapper", "stats_window_size", "support_multi_env", "supported_action_spaces")
 # With the env's cap on each reward weight, rewards stay far inside float32 (the env's MAX_REWARD_WEIGHT).
 MAX_REWARD_SCALE = 1e6
 
@@ -132,7 +134,7 @@ def check_hyperparameters(values: dict[str, Any]) -> None:
                 "None, a number > 0 or a schedule")  # fmt: skip
     if "verbose" in values:
         verbose = values["verbose"]
-        require("verbose", verbose, is_integer(verbose) and verbose in (0, 1, 2), "0, 1 or 2")
+        require("verbose", verbose, (is_integer(verbose) or is_bool(verbose)) and verbose in (0, 1, 2), "0, 1 or 2")
     if "tensorboard_log" in values:
         folder = values["tensorboard_log"]
         require("tensorboard_log", folder, folder is None or isinstance(folder, (str, os.PathLike)), "None or a folder")
@@ -142,7 +144,10 @@ def check_hyperparameters(values: dict[str, Any]) -> None:
 
 
 def constructor_keywords(algo: type[CompassPPO]) -> set[str]:
-    """The keywords ``algo(...)`` takes: its own and those its ``**kwargs`` hands to SB3's constructors."""
+    """The keywords ``algo(...)`` takes: its own and those its ``**kwargs`` hands to SB3's constructors.
+
+    :param algo: CompassPPO or a subclass
+    """
     names: set[str] = set()
     for klass in algo.__mro__:
         if "__init__" in vars(klass) and klass is not object:
@@ -153,7 +158,11 @@ def constructor_keywords(algo: type[CompassPPO]) -> set[str]:
 
 def check_keywords(algo: type[CompassPPO], keywords: dict[str, Any]) -> None:
     """:func:`check_hyperparameters` of ``algo(**keywords)`` before any env exists: the constructor's defaults stand
-    for the checked keywords not given (``compass train -optimize`` checks a block's fixed values so, once)."""
+    for the checked keywords not given (``compass train -optimize`` checks a block's fixed values so, once).
+
+    :param algo: CompassPPO or a subclass
+    :param keywords: constructor keywords (others than the checked ones are passed over)
+    """
     parameters = inspect.signature(algo.__init__).parameters
     defaults = {name: parameters[name].default for name in CHECKED_HYPERPARAMETERS}
     checked = (*CHECKED_HYPERPARAMETERS, *CHECKED_SB3_KEYWORDS)
@@ -214,6 +223,8 @@ class CompassPPO(PPO):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
+        if isinstance(kwargs.get("tensorboard_log"), os.PathLike):  # a Path would be pickled into the model file
+            kwargs["tensorboard_log"] = os.fspath(kwargs["tensorboard_log"])
         given = locals()
         check_hyperparameters({**{name: given[name] for name in CHECKED_HYPERPARAMETERS},
                                **{name: kwargs[name] for name in CHECKED_SB3_KEYWORDS if name in kwargs}})  # fmt: skip
@@ -230,6 +241,7 @@ class CompassPPO(PPO):
         self.team_size = 1
         if env is not None:
             env = self._wrap_team_env(env)
+            self.team_size = env.agents_per_env
         if rollout_buffer_class is TeamDictRolloutBuffer:
             rollout_buffer_kwargs = {"team_size": self.team_size, **(rollout_buffer_kwargs or {})}
         with warnings.catch_warnings():
@@ -274,22 +286,19 @@ class CompassPPO(PPO):
             super()._setup_lr_schedule()
 
     def _wrap_team_env(self, env: GymEnv) -> TeamRewardWrapper:
+        """``env`` in the team wrapper (its ``team_size`` read from the observation space); the model is unchanged."""
         if not isinstance(env, VecEnv):
             raise ValueError("env must be a VecEnv from compass_sb3.make_vec_env (one index per agent)")
-        self.team_size = ObservationLayout.from_space(env.observation_space).n_agents
+        team_size = ObservationLayout.from_space(env.observation_space).n_agents
         if not is_vecenv_wrapped(env, VecMonitor):
             env = VecMonitor(env)
-        return TeamRewardWrapper(env, self.team_size, self._weights_at(0.0), self.reward_scale)
+        return TeamRewardWrapper(env, team_size, self._weights_at(0.0), self.reward_scale)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
-        team_size = self.team_size
         if not isinstance(env, TeamRewardWrapper):
             env = self._wrap_team_env(env)
-        try:
-            super().set_env(env, force_reset=force_reset)
-        except (ValueError, AssertionError):  # SB3 refused the env: the model stays as it was
-            self.team_size = team_size
-            raise
+        super().set_env(env, force_reset=force_reset)  # a refused env leaves the model as it was
+        self.team_size = env.agents_per_env
 
     def save(
         self,
@@ -417,7 +426,7 @@ class CompassPPO(PPO):
     @classmethod
     def load(  # type: ignore[override]  # SB3's load, with trusted
         cls,
-        path: str | pathlib.Path,
+        path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,
         device: torch.device | str = "auto",
         custom_objects: dict[str, Any] | None = None,
@@ -430,29 +439,30 @@ class CompassPPO(PPO):
         (:mod:`compass_sb3.model_files`), so that a file from others runs no code; a file in ``models/`` must match
         ``models/manifest.json``.
 
-        :param path: the ``.zip`` model file (".zip" may be left out, as in SB3)
+        :param path: the ``.zip`` model file (".zip" may be left out, as in SB3), or a binary file object of it
         :param env: the env to attach (SB3's)
         :param device: torch device (SB3's)
         :param custom_objects: values that replace the file's entries (SB3's)
         :param print_system_info: print the system info saved with the model (SB3's)
         :param force_reset: reset the env before the next ``learn`` (SB3's)
         :param trusted: the file is trusted: SB3's own load, which unpickles its entries (and can run code)
-        :param kwargs: constructor keywords to set on the loaded model (a name that is none is refused)
+        :param kwargs: constructor keywords to set on the loaded model (a name that is none, or one SB3 reads only
+            at construction, is refused)
         """
-        require("trusted", trusted, isinstance(trusted, bool), "True or False")
-        keywords = constructor_keywords(cls)
-        unknown = sorted(set(kwargs) - keywords)
+        require("trusted", trusted, is_bool(trusted), "True or False")
+        unknown = sorted(set(kwargs) - constructor_keywords(cls))
         if unknown:
             raise ValueError(f"load: {unknown} are not keywords of {cls.__name__} (see docs/policy.md)")
+        fixed = sorted(set(kwargs) & set(CONSTRUCTION_ONLY_KEYWORDS))
+        if fixed:
+            raise ValueError(f"load: {fixed} take effect at construction only; they cannot be changed on load")
         if not trusted:
-            if not isinstance(path, (str, os.PathLike)):
-                raise ValueError(f"path must be a file path (a file object cannot be checked), got "
-                                 f"{type(path).__name__}; trusted=True loads it unchecked")  # fmt: skip
-            path = pathlib.Path(path)
-            if not path.is_file() and path.with_name(path.name + ".zip").is_file():
-                path = path.with_name(path.name + ".zip")
-            check_shipped(path)
-            custom_objects = {**rebuilt_entries(path), **(custom_objects or {})}
+            if isinstance(path, (str, os.PathLike)):
+                path = pathlib.Path(path)
+                if not path.is_file() and path.with_name(path.name + ".zip").is_file():
+                    path = path.with_name(path.name + ".zip")
+                check_shipped(path)
+            custom_objects = {**rebuilt_entries(path, replaced=custom_objects or {}), **(custom_objects or {})}
         return super().load(path, env=env, device=device, custom_objects=custom_objects,
                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)  # fmt: skip
 
@@ -474,9 +484,8 @@ class CompassPPO(PPO):
             (ours, not in the paper; see :mod:`compass_sb3.team_moves`)
         :return: each agent's move
         """
-        require("deterministic", deterministic, isinstance(deterministic, bool), "True or False")
-        require("distinct_destinations", distinct_destinations, isinstance(distinct_destinations, bool),
-                "True or False")  # fmt: skip
+        require("deterministic", deterministic, is_bool(deterministic), "True or False")
+        require("distinct_destinations", distinct_destinations, is_bool(distinct_destinations), "True or False")
         self._check_act_observations(observations)
         agents = list(observations)
         stacked = {key: np.stack([observations[agent][key] for agent in agents]) for key in observations[agents[0]]}

@@ -53,7 +53,8 @@ def d_model_choices(policy_kwargs: dict[str, Any]) -> list[int]:
     return choices
 
 
-# The keywords sample_compass_ppo_params sets in every trial (the block's own values of them are not used).
+# The keywords sample_compass_ppo_params sets in every trial: the trial's value replaces the block's (for
+# policy_kwargs only d_model is replaced, the block's other policy keywords stay).
 SEARCHED_KEYWORDS = ("learning_rate", "n_epochs", "batch_size", "ent_coef", "clip_range", "gae_lambda", "policy_kwargs")
 
 

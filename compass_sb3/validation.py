@@ -20,6 +20,11 @@ def is_integer(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
+def is_bool(value: Any) -> bool:
+    """Whether ``value`` is a Python or numpy bool."""
+    return isinstance(value, (bool, np.bool_))
+
+
 def is_real(value: Any) -> bool:
     """Whether ``value`` is a finite Python or numpy number (not a bool)."""
     number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)

@@ -152,7 +152,12 @@ class _SeededMarkovVectorEnv(MarkovVectorEnv):
 def checked_actions(actions: Any, observations: Any, num_envs: int) -> np.ndarray:
     """``actions`` as SB3 passes them, ``(num_envs,)`` integers, each a move that the last observations'
     ``action_mask`` allows (when they hold one); else one ``ValueError`` line, before any env copy or worker process
-    sees them (a worker that meets a bad action dies)."""
+    sees them (a worker that meets a bad action dies).
+
+    :param actions: the actions given to ``step``
+    :param observations: the vec env's last observations (None before the first reset: no mask to check)
+    :param num_envs: the vec env's indices (one per agent of every copy)
+    """
     array = np.asarray(actions)
     if array.shape != (num_envs,) or array.dtype.kind not in "iu":
         raise ValueError(f"actions must be {num_envs} integers (one per agent of every env copy), got an array of "
@@ -230,6 +235,7 @@ class CompassVecEnv(NextResetSettings, VecEnv):
         require("num_cpus", num_cpus, is_integer(num_cpus) and num_cpus >= 0, "an integer >= 0")
         probe = env_fns[0]()
         if not isinstance(probe, ParallelEnv):
+            probe.close()
             raise ValueError(f"env_fns must build PettingZoo ParallelEnvs (persistent_monitoring_v0.parallel_env), "
                              f"got a {type(probe).__name__}")  # fmt: skip
         self.n_env_copies = len(env_fns)

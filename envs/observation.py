@@ -192,6 +192,11 @@ class ObservationSettings:
         return OBS_DTYPES[self.obs_dtype]
 
     @property
+    def n_slots(self) -> int:
+        """Pooled slots of the node history: ``history / pool_stride``."""
+        return self.history // self.pool_stride
+
+    @property
     def state_size(self) -> int:
         return 4 * self.n_targets + 2 * self.n_agents + 1
 

@@ -342,11 +342,14 @@ def test_bad_calls_get_one_line_naming_what_to_do():
         name = type(policy).__name__
         with pytest.raises(RuntimeError, match=rf"^{name}.act\(\) before reset\(\)"):
             policy.act(observations)
-        with pytest.raises(ValueError, match="^reset: observations holds no agent"):
+        with pytest.raises(ValueError, match="^observations holds no agent"):
             policy.reset({})
         policy.reset(observations)
-        with pytest.raises(ValueError, match=rf"^{name}.act: the observations' graph has 40 nodes, the one reset"):
+        with pytest.raises(ValueError, match=rf"^{name}.act: the observations' graph \(40 nodes\) is not the one"):
             policy.act(other)
+        same_size, _ = make_env().reset(seed=1)  # another graph of as many nodes
+        with pytest.raises(ValueError, match=rf"^{name}.act: the observations' graph \(30 nodes\) is not the one"):
+            policy.act(same_size)
         assert set(policy.act(observations)) == set(observations)  # still playing its own episode
     from compass_sb3.evaluation import make_team_policy
 

@@ -695,26 +695,18 @@ def test_demo_refuses_a_missing_model_before_training(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------------------- compass train on Ray
-def ray_processes() -> list[str]:
-    """The command lines of the Ray head processes (raylet, gcs_server) that this test process started."""
-    parents, commands = {}, {}
+def ray_processes() -> set[int]:
+    """The process ids of the Ray head processes (raylet, gcs_server) running on this machine."""
+    found = set()
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
-                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-                commands[int(entry.name)] = (entry / "cmdline").read_bytes().decode(errors="replace")
+                command = (entry / "cmdline").read_bytes().decode(errors="replace")
             except OSError:
                 continue
-
-    def started_here(pid: int) -> bool:
-        while pid > 1:
-            pid = parents.get(pid, 0)
-            if pid == os.getpid():
-                return True
-        return False
-
-    return [command for pid, command in commands.items()
-            if ("raylet" in command or "gcs_server" in command) and started_here(pid)]  # fmt: skip
+            if "raylet" in command or "gcs_server" in command:
+                found.add(int(entry.name))
+    return found
 
 
 @pytest.mark.xdist_group("ray")  # with the other Ray tests under pytest-xdist: it counts Ray processes
@@ -730,7 +722,7 @@ def test_train_on_ray_workers_from_the_flags_and_from_the_block(tmp_path, monkey
         workers.append(self.num_workers)
 
     monkeypatch.setattr(RayVecEnv, "__init__", recorded_init)
-    before = len(ray_processes())
+    before = ray_processes()
     train_main(train_args(tmp_path, "--ray", "--ray-workers", "2", "--eval-freq", "-1", n=160))
     model = CompassPPO.load(experiment(tmp_path) / f"{TINY}.zip")
     assert model.num_timesteps == ROLLOUT
@@ -742,10 +734,10 @@ def test_train_on_ray_workers_from_the_flags_and_from_the_block(tmp_path, monkey
     args = yaml.safe_load((experiment(tmp_path, 2) / TINY / "args.yml").read_text())
     assert args["ray_workers"] == 2
     assert workers == [2, 2]  # both runs stepped their envs in two Ray workers
-    deadline = time.monotonic() + 30
-    while len(ray_processes()) != before and time.monotonic() < deadline:
+    deadline = time.monotonic() + 30  # the Ray the runs started is shut down (whichever process is their parent now)
+    while ray_processes() - before and time.monotonic() < deadline:
         time.sleep(0.5)
-    assert len(ray_processes()) == before  # the Ray it started is shut down
+    assert not ray_processes() - before
 
 
 def test_ray_flags_are_checked(tmp_path):

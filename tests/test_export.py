@@ -310,7 +310,7 @@ def test_errors_are_one_line(tmp_path):
 
 def test_export_actor_refuses_a_folder_or_no_model_before_exporting(shipped, tmp_path):
     model, _ = shipped
-    with pytest.raises(ValueError, match=r"^out_path must be the path of the .onnx file to write \(not a folder\)"):
+    with pytest.raises(ValueError, match=r"^out_path \(--out\) must be the path of the .onnx file to write"):
         export_actor(model, tmp_path)
     for wrong in (None, 123, model.policy):
         with pytest.raises(ValueError, match=r"^model must be a CompassPPO model or the path of its .zip, got"):

@@ -195,3 +195,26 @@ def test_a_model_with_sb3s_dict_policy_loads_checked(tmp_path):
     vec_env = make_vec_env(1, dict(n_nodes=3, k_neighbors=2, n_agents=2, n_targets=1, budget=3), seed=0)
     CompassPPO("MultiInputPolicy", vec_env, n_steps=4, batch_size=4).save(tmp_path / "mlp.zip")
     assert type(CompassPPO.load(tmp_path / "mlp.zip", device="cpu").policy) is MultiInputActorCriticPolicy
+
+
+def test_what_a_user_saves_loads_checked(tmp_path):
+    from compass_sb3 import make_vec_env
+
+    vec_env = make_vec_env(1, dict(n_nodes=20, k_neighbors=4, n_agents=2, n_targets=1, budget=4), seed=0)
+    tiny = dict(n_steps=4, batch_size=8, policy_kwargs=dict(d_model=16, n_heads=2))
+    CompassPPO("CompassPolicy", vec_env, tensorboard_log=tmp_path / "runs", **tiny).save(tmp_path / "path.zip")
+    assert CompassPPO.load(tmp_path / "path.zip").tensorboard_log == str(tmp_path / "runs")  # stored as text
+    CompassPPO("CompassPolicy", vec_env, learning_rate=lambda progress: 1e-3, **tiny).save(tmp_path / "lambda.zip")
+    with pytest.raises(ValueError, match=r"data entry 'learning_rate' is not what .* \(trusted=True loads a file"):
+        CompassPPO.load(tmp_path / "lambda.zip")
+    replaced = {"learning_rate": 1e-3, "lr_schedule": lambda progress: 1e-3}  # SB3's way to skip an entry
+    assert CompassPPO.load(tmp_path / "lambda.zip", custom_objects=replaced).learning_rate == 1e-3
+    with open(SHIPPED, "rb") as stream:  # a file object is checked as a path is
+        assert CompassPPO.load(stream, device="cpu").num_timesteps > 0
+    marker = tmp_path / "PWNED"
+    with open(crafted(SHIPPED, tmp_path / "crafted.zip", "something_extra", marker), "rb") as stream:
+        with pytest.raises(ValueError, match="data entry 'something_extra' holds pickled Python"):
+            CompassPPO.load(stream, device="cpu")
+    assert not marker.exists()
+    with pytest.raises(ValueError, match=r"^load: \['stats_window_size'\] take effect at construction only"):
+        CompassPPO.load(tmp_path / "path.zip", stats_window_size=5)

@@ -221,14 +221,17 @@ def test_bad_inputs_are_refused(tiny_model):
         agent.decide([MeasurementMessage(1, 0, 0, SensorReading.empty(5))])
     with pytest.raises(ValueError, match="malformed measurement message"):
         agent.decide([b"\x01\x02"])
-    with pytest.raises(ValueError, match="^message from robot 1: a position or time is not finite"):
+    with pytest.raises(ValueError, match="^message from robot 1: reading: a position or time is not finite"):
         agent.decide([MeasurementMessage(1, 0, 0, nan_reading)])
     # a teammate's node outside the graph: refused before anything of the step is recorded, so the robot goes on
     off_graph = MeasurementMessage(1, 0, 999, SensorReading.empty(TINY["n_targets"])).encode()
     with pytest.raises(ValueError, match=r"^message from robot 1: node 999 is not a node of the graph \(0 to 29\)"):
         agent.decide([off_graph])
+    with pytest.raises(ValueError, match=r"^message from robot 1: node must be an integer in \[0, 65535\], got 2.5"):
+        agent.decide([MeasurementMessage(1, 0, 2.5, SensorReading.empty(TINY["n_targets"]))])
     assert agent.teammate_nodes == {} and agent.belief.n_rows == 0
-    agent.decide([])
+    # another step's message and this robot's own are ignored, whatever they hold
+    agent.decide([MeasurementMessage(1, 5, 0, nan_reading), MeasurementMessage(0, 0, 0, nan_reading)])
     with pytest.raises(ValueError, match="drop"):
         play_onboard_episode(tiny_model, 0, 1.5, **TINY)
     with pytest.raises(ValueError, match="n_targets"):
@@ -258,6 +261,8 @@ def test_a_policy_for_other_targets_or_history_is_refused_at_construction(tiny_m
         OnboardAgent(other.graph, True, tiny_model, other.observation_settings())
     with pytest.raises(ValueError, match=r"^graph must be the mission's Graph"):
         OnboardAgent(None, 0, tiny_model, other.observation_settings())
+    with pytest.raises(ValueError, match=r"^settings must be the env's ObservationSettings"):
+        OnboardAgent(other.graph, 0, tiny_model, None)
 
 
 def test_a_policy_must_return_a_move_index_and_decide_a_list_of_messages(tiny_model):

@@ -133,24 +133,25 @@ def test_sigkill_of_a_script_with_env_worker_processes_leaves_no_worker_behind(t
     assert_sigkill_leaves_no_orphan(main, lambda: main.stdout.readline().strip() == "ready", 2)  # two env workers
 
 
-# compass train, its learn() announced on stderr and its final save slowed, so that a second Ctrl-C surely comes while
-# the first one's save is under way.
+# compass train, each finished rollout announced on stderr and its final save slowed, so that the first Ctrl-C comes
+# after some training and the second surely while the first one's save is under way.
 SLOW_SAVE_TRAIN = """
 import sys, time
 from compass_sb3 import CompassPPO
 from compass_sb3.cli import main
 
-learn, save = CompassPPO.learn, CompassPPO.save
+collect, save = CompassPPO.collect_rollouts, CompassPPO.save
 
-def announced_learn(self, *args, **kwargs):
-    print("learning", file=sys.stderr, flush=True)
-    return learn(self, *args, **kwargs)
+def announced_rollout(self, *args, **kwargs):
+    result = collect(self, *args, **kwargs)
+    print("rolled out", file=sys.stderr, flush=True)
+    return result
 
 def slow_save(self, *args, **kwargs):
     time.sleep(2)
     return save(self, *args, **kwargs)
 
-CompassPPO.learn, CompassPPO.save = announced_learn, slow_save
+CompassPPO.collect_rollouts, CompassPPO.save = announced_rollout, slow_save
 main(sys.argv[1:])
 """
 
@@ -173,8 +174,7 @@ def test_a_second_ctrl_c_of_compass_train_does_not_break_the_final_save(tmp_path
     try:
         for line in main.stderr:
             lines.append(line)
-            if line.strip() == "learning":
-                time.sleep(1)  # a few rollouts in
+            if line.strip() == "rolled out" and lines.count(line) == 1:  # the first Ctrl-C, after a rollout
                 os.killpg(main.pid, signal.SIGINT)
             elif line.startswith("Interrupted: saving the model"):
                 os.killpg(main.pid, signal.SIGINT)  # the second Ctrl-C, during the (slowed) save

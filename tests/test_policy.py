@@ -226,9 +226,9 @@ def test_the_policy_reads_the_envs_laplacian_encoding_width():
     assert ENV_DIM == POLICY_DIM  # the policy reads the env's layout without importing the simulator
 
 
-def test_the_nearest_agent_distance_the_policy_reads_is_zero_exactly_at_the_agents_nodes(vec_env):
+def test_the_observed_nearest_agent_distance_is_zero_exactly_at_the_agents_nodes(vec_env):
     obs = vec_env.reset()
-    for _ in range(4):  # pooled presence is 0.5 on every second step (stride 2); the distance is exact
+    for _ in range(4):
         tensors = obs_as_tensor(obs, "cpu")
         present = (tensors["node_graph"][..., -1] == 0).float()
         nodes = vec_env.get_attr("agent_nodes")[0]

@@ -23,7 +23,7 @@ from compass_sb3.evaluation.methods import (
 )
 from compass_sb3.evaluation.play import RunSpec
 from compass_sb3.registration import PAPER_SETTING, check_env_kwargs
-from compass_sb3.validation import MAX_SEED, is_integer
+from compass_sb3.validation import MAX_SEED, is_bool, is_integer
 
 # The paper's evaluation grid (Section V-B, Table I): K x M; its default setting is PAPER_SETTING's.
 PAPER_NODES = (100, 200, 400)
@@ -97,7 +97,7 @@ class EvaluationPlan:
         if not isinstance(self.out, (str, os.PathLike)):
             raise ValueError(f"out must be a folder path, got {self.out!r}")
         for name in ("distinct_destinations", "std", "progress"):
-            if not isinstance(getattr(self, name), bool):
+            if not is_bool(getattr(self, name)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.default_setting is not None and (
             isinstance(self.default_setting, (str, bytes)) or not isinstance(self.default_setting, Iterable)

@@ -11,7 +11,7 @@ import torch
 from compass_sb3 import CompassPPO, make_vec_env
 from compass_sb3.envs import persistent_monitoring_v0
 from compass_sb3.envs.observation import SensorReading
-from compass_sb3.messages import MeasurementMessage, message_size
+from compass_sb3.messages import MeasurementMessage, decode, message_size
 from compass_sb3.model_files import load_model
 from compass_sb3.onboard import (
     BELIEF_METRICS,
@@ -230,6 +230,9 @@ def test_bad_inputs_are_refused(tiny_model):
     with pytest.raises(ValueError, match=r"^message from robot 1: node must be an integer in \[0, 65535\], got 2.5"):
         agent.decide([MeasurementMessage(1, 0, 2.5, SensorReading.empty(TINY["n_targets"]))])
     assert agent.teammate_nodes == {} and agent.belief.n_rows == 0
+    # what compass fleet's robots drop as lost before deciding
+    assert agent.message_problem(decode(off_graph)) == "node 999 is not a node of the graph (0 to 29)"
+    assert agent.message_problem(MeasurementMessage(1, 0, 3, SensorReading.empty(TINY["n_targets"]))) is None
     # another step's message and this robot's own are ignored, whatever they hold
     agent.decide([MeasurementMessage(1, 5, 0, nan_reading), MeasurementMessage(0, 0, 0, nan_reading)])
     with pytest.raises(ValueError, match="drop"):

@@ -48,7 +48,7 @@ from compass_sb3.envs.observation import (
 )
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, parallel_env
 from compass_sb3.messages import MeasurementMessage, decode, reading_problem
-from compass_sb3.policies.layout import targets_from_node_features
+from compass_sb3.policies.layout import fit_problem, targets_from_node_features
 from compass_sb3.validation import is_integer, is_real, require
 
 Observation = dict[str, np.ndarray]
@@ -139,20 +139,20 @@ def check_policy_fits(policy: MovePolicy, settings: ObservationSettings) -> None
     :param policy: the agent's policy (:func:`load_policy`); a callable of the user's is not checked
     :param settings: the mission's observation settings
     """
-    slots, n_targets = settings.n_slots, settings.n_targets
     if isinstance(policy, OnnxPolicy):
         shape = next((node.shape for node in policy.session.get_inputs() if node.name == "node_history"), None)
         if shape is None:
             raise ValueError(f"policy: {policy.path} has no node_history input: not an actor that compass export wrote")
-        read = (shape[2], targets_from_node_features(shape[3])) if all(isinstance(d, int) for d in shape[2:]) else None
+        if not all(isinstance(d, int) for d in shape[2:]):
+            return  # an actor with a dynamic history axis reads any
+        trained = (targets_from_node_features(shape[3]), shape[2])
     elif isinstance(policy, ModelPolicy) and hasattr(getattr(policy.model, "policy", None), "layout"):
-        layout = policy.model.policy.layout
-        read = (layout.n_slots, layout.n_targets)
+        trained = (policy.model.policy.layout.n_targets, policy.model.policy.layout.n_slots)
     else:
         return  # a callable of the user's: it reads what it reads
-    if read is not None and read != (slots, n_targets):
-        raise ValueError(f"policy reads {read[1]} targets and {read[0]} history slots, the mission gives {n_targets} "
-                         f"and {slots} (set n_targets, history and pool_stride as in training)")  # fmt: skip
+    problem = fit_problem(trained, (settings.n_targets, settings.n_slots), "mission")
+    if problem is not None:
+        raise ValueError(f"policy: {problem}")
 
 
 def observation_settings(n_nodes: int, n_agents: int, **env_kwargs: Any) -> ObservationSettings:
@@ -367,6 +367,8 @@ def play_onboard_episode(
     :param env_kwargs: keywords of the env (built with ``track_metrics=True``, as ``compass eval`` does)
     """
     drop = check_drop(drop)
+    if "track_metrics" in env_kwargs:
+        raise ValueError("env_kwargs: track_metrics is set by play_onboard_episode (True, as compass eval)")
     env = parallel_env(**env_kwargs, track_metrics=True)
     observations, _ = env.reset(seed=seed)
     n_agents = env.n_agents
@@ -430,6 +432,11 @@ def evaluate_message_loss(
     :param drops: the fractions of messages lost
     :param env_kwargs: keywords of the env
     """
+    for name, values in (("seeds", seeds), ("drops", drops)):
+        if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+            raise ValueError(f"{name} must be a list, got {values!r}")
+    for drop in drops:
+        check_drop(drop)
     one_each = isinstance(policies, Sequence) and not isinstance(policies, (str, bytes))
     loaded = [load_policy(p) for p in policies] if one_each else load_policy(policies)
     rows = []

@@ -43,7 +43,7 @@ from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, MAX_REWAR
 from compass_sb3.files import atomic_path
 from compass_sb3.model_files import check_shipped, rebuilt_entries
 from compass_sb3.policies import CompassPolicy, ObservationLayout
-from compass_sb3.policies.layout import targets_from_node_features
+from compass_sb3.policies.layout import fit_problem, targets_from_node_features
 from compass_sb3.team_moves import draw_team_moves
 from compass_sb3.validation import MAX_SEED, is_bool, is_integer, is_real, require
 
@@ -534,9 +534,7 @@ class CompassPPO(PPO):
             return  # SB3's own policies read fixed shapes and check them themselves
         history = observations[first]["node_history"]
         layout = self.policy.layout
-        n_slots, n_targets = history.shape[-2], targets_from_node_features(history.shape[-1])
-        if (n_slots, n_targets) != (layout.n_slots, layout.n_targets):
-            raise ValueError(
-                f"act: the model was trained with {layout.n_targets} targets and {layout.n_slots} history slots, the "
-                f"env gives {n_targets} and {n_slots} (set n_targets, history and pool_stride as in training)"
-            )
+        given = (targets_from_node_features(history.shape[-1]), history.shape[-2])
+        problem = fit_problem((layout.n_targets, layout.n_slots), given, "env")
+        if problem is not None:
+            raise ValueError(f"act: {problem}")

@@ -367,6 +367,11 @@ def make_vec_env(
         # Checked before the import, so that a bad count fails at once and without Ray.
         require("num_workers", num_workers, is_integer(num_workers) and 1 <= num_workers <= n_envs,
                 f"an integer from 1 to n_envs ({n_envs})")  # fmt: skip
+        probe = env_fns[0]()  # refused here, in one line, rather than inside a Ray actor
+        probe.close()
+        if not isinstance(probe, ParallelEnv):
+            raise ValueError(f"env_fn must build PettingZoo ParallelEnvs (persistent_monitoring_v0.parallel_env), got "
+                             f"a {type(probe).__name__}")  # fmt: skip
         from compass_sb3.ray_vec_env import RayVecEnv
 
         vec_env = RayVecEnv(env_fns, num_workers=num_workers, ray_address=ray_address)

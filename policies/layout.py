@@ -23,6 +23,19 @@ REQUIRED_KEYS = (
 )
 
 
+def fit_problem(trained: tuple[int, int], given: tuple[int, int], source: str) -> str | None:
+    """Why a network cannot read these observations, or None: another number of targets or of history slots.
+
+    :param trained: (targets, history slots) the network was trained with
+    :param given: (targets, history slots) of the observations
+    :param source: what gives the observations ("env", "mission")
+    """
+    if trained == given:
+        return None
+    return (f"the model was trained with {trained[0]} targets and {trained[1]} history slots, the {source} gives "
+            f"{given[0]} and {given[1]} (set n_targets, history and pool_stride as in training)")  # fmt: skip
+
+
 def targets_from_node_features(n_features: int) -> int:
     """N from the width of a node-history frame, 4N + 1 (mean and std now and ahead per target, presence)."""
     return (n_features - 1) // 4

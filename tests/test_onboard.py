@@ -256,7 +256,11 @@ def test_a_policy_for_other_targets_or_history_is_refused_at_construction(tiny_m
     other = persistent_monitoring_v0.parallel_env(**{**TINY, "n_targets": 3})
     other.reset(seed=0)
     for policy in (OnnxPolicy(onnx_path), tiny_model):
-        with pytest.raises(ValueError, match=r"^policy reads 2 targets and 4 history slots, the mission gives 3 and 4"):
+        with pytest.raises(
+            ValueError,
+            match=r"^policy: the model was trained with 2 targets and 4 history slots, the "
+            r"mission gives 3 and 4",
+        ):
             OnboardAgent(other.graph, 0, policy, other.observation_settings())
     with pytest.raises(ValueError, match=r"^threads must be an integer >= 1, got -3"):
         OnnxPolicy(onnx_path, threads=-3)
@@ -283,3 +287,13 @@ def test_a_policy_must_return_a_move_index_and_decide_a_list_of_messages(tiny_mo
         agent.decide(message.encode())
     with pytest.raises(ValueError, match=r"^message sender must be an integer in \[0, 65535\], got 1.5"):
         MeasurementMessage(1.5, 0, 0, reading).encode()
+
+
+def test_episode_keywords_are_checked_before_any_episode(tiny_model):
+    with pytest.raises(ValueError, match="^env_kwargs: track_metrics is set by play_onboard_episode"):
+        play_onboard_episode(tiny_model, 0, 0.0, **TINY, track_metrics=False)
+    for kwargs, match in ((dict(seeds=3), "^seeds must be a list, got 3"), (dict(seeds=[0], drops=0.1),
+                                                                            "^drops must be a list, got 0.1"),
+                          (dict(seeds=[0], drops=[0.1, 2.0]), "^drop must be a fraction in \\[0, 1\\]")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            evaluate_message_loss(tiny_model, **kwargs, **TINY)

@@ -291,3 +291,5 @@ def test_make_vec_env_refuses_what_builds_no_parallel_env():
         make_vec_env(1, SMALL, env_fn="x")
     with pytest.raises(ValueError, match="^env_fns must build PettingZoo ParallelEnvs .* got a OrderEnforcingWrapper"):
         make_vec_env(1, SMALL, env_fn=persistent_monitoring_v0.env)  # the AEC env
+    with pytest.raises(ValueError, match="^env_fn must build PettingZoo ParallelEnvs .* got a OrderEnforcingWrapper"):
+        make_vec_env(1, SMALL, env_fn=persistent_monitoring_v0.env, backend="ray")  # before any Ray starts

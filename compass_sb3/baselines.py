@@ -26,7 +26,7 @@ from scipy.sparse.csgraph import shortest_path
 
 from compass_sb3.episode import Observations, TeamPolicy
 from compass_sb3.policies.layout import targets_from_node_features
-from compass_sb3.validation import MAX_SEED, is_integer, require
+from compass_sb3.validation import MAX_SEED, is_seed, require
 
 # Bids decay with path distance on this scale (about two edges at K = 200): a near, fairly uncertain target beats
 # a far, very uncertain one.
@@ -112,7 +112,7 @@ class RandomPolicy(TeamPolicy):
 
     @staticmethod
     def _generator(seed: int | None) -> np.random.Generator:
-        require("seed", seed, seed is None or (is_integer(seed) and 0 <= seed <= MAX_SEED),
+        require("seed", seed, seed is None or is_seed(seed),
                 f"None or an integer in [0, {MAX_SEED}]")  # fmt: skip
         return np.random.default_rng(None if seed is None else [seed, RANDOM_POLICY_STREAM])
 

@@ -26,7 +26,7 @@ from compass_sb3.curriculum import TeamRewardWrapper
 from compass_sb3.envs.persistent_monitoring_v0 import PAPER_FINAL_REWARD_WEIGHTS
 from compass_sb3.files import atomic_path
 from compass_sb3.registration import ENV_IDS, check_env_kwargs, env_constructor, resolve_env_kwargs
-from compass_sb3.validation import MAX_SEED, is_integer
+from compass_sb3.validation import MAX_SEED, is_integer, is_seed
 from compass_sb3.vec_env import make_vec_env
 from compass_sb3.zoo import Hyperparameters, algorithm, load_hyperparameters
 
@@ -95,7 +95,7 @@ class Experiment:
         algorithm(algo)
         if env_id not in ENV_IDS:
             raise ValueError(f"--env: unknown env id {env_id!r}; compass_sb3 registers {sorted(ENV_IDS)}")
-        if seed is not None and not (is_integer(seed) and 0 <= seed <= MAX_SEED):
+        if seed is not None and not is_seed(seed):
             raise ValueError(f"--seed must be an integer from 0 to {MAX_SEED}, got {seed!r}")
         if n_timesteps is not None and not (is_integer(n_timesteps) and n_timesteps >= 1):
             raise ValueError(f"-n/--n-timesteps must be an integer >= 1, got {n_timesteps!r}")

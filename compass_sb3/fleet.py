@@ -53,7 +53,7 @@ from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, parallel_
 from compass_sb3.messages import MeasurementMessage, decode
 from compass_sb3.onboard import OnboardAgent, check_drop, load_policy, message_dropped
 from compass_sb3.process import end_with_process, limit_blas_threads
-from compass_sb3.validation import MAX_SEED
+from compass_sb3.validation import MAX_SEED, is_seed
 
 # Frames of the protocol (the first frame of every multipart message).
 START, SENSE, END, READY, MOVE, PING, MEASUREMENT = b"start", b"sense", b"end", b"ready", b"move", b"ping", b"meas"
@@ -199,10 +199,9 @@ def _robot_loop(config: RobotConfig, context: Any) -> None:
         expected = {j for j in teammates if live[j]}
         inbox = _collect(subscriber, pending, sensed.step, expected, config.bus_timeout_s)
         lost_here = {sender for sender in inbox if message_dropped(config.seed, m, sender, sensed.step, config.drop)}
+        received = [decode(data) for sender, data in inbox.items() if sender in teammates and sender not in lost_here]
         # a message this robot cannot record (a node off its graph, say) is lost like a dropped one
-        kept = [data for sender, data in inbox.items() if sender in teammates and sender not in lost_here
-                and agent.message_problem(decode(data)) is None]  # fmt: skip
-        waypoint = agent.decide(kept)
+        waypoint = agent.decide([message for message in received if agent.message_problem(message) is None])
         missing = len(expected.difference(inbox))
         control.send_multipart([MOVE, WAYPOINT.pack(sensed.step, waypoint.action, missing)])
 
@@ -411,7 +410,7 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     log = (lambda line: print(line, file=sys.stderr, flush=True)) if args.verbose else None
     try:
-        if not 0 <= args.seed <= MAX_SEED:
+        if not is_seed(args.seed):
             raise ValueError(f"--seed must be an integer in [0, {MAX_SEED}], got {args.seed}")
         env_kwargs: dict[str, Any] = {}
         if args.env_kwargs:

@@ -49,7 +49,7 @@ from compass_sb3.envs.observation import (
 from compass_sb3.envs.persistent_monitoring_v0 import EPISODE_METRICS, parallel_env
 from compass_sb3.messages import MeasurementMessage, decode, reading_problem
 from compass_sb3.policies.layout import fit_problem, targets_from_node_features
-from compass_sb3.validation import is_integer, is_real, require
+from compass_sb3.validation import is_integer, is_list, is_real, require
 
 Observation = dict[str, np.ndarray]
 # The metrics of the env that a belief has (the visits are the team's, counted by the simulator).
@@ -433,7 +433,7 @@ def evaluate_message_loss(
     :param env_kwargs: keywords of the env
     """
     for name, values in (("seeds", seeds), ("drops", drops)):
-        if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+        if not is_list(values):
             raise ValueError(f"{name} must be a list, got {values!r}")
     for drop in drops:
         check_drop(drop)

@@ -45,7 +45,7 @@ from compass_sb3.model_files import check_shipped, rebuilt_entries
 from compass_sb3.policies import CompassPolicy, ObservationLayout
 from compass_sb3.policies.layout import fit_problem, targets_from_node_features
 from compass_sb3.team_moves import draw_team_moves
-from compass_sb3.validation import MAX_SEED, is_bool, is_integer, is_real, require
+from compass_sb3.validation import MAX_SEED, is_bool, is_integer, is_real, is_seed, require
 
 # Team episodes whose statistics are averaged in the logs (SB3's ep_info_buffer keeps 100 too).
 STATS_WINDOW = 100
@@ -126,7 +126,7 @@ def check_hyperparameters(values: dict[str, Any]) -> None:
         require("normalize_advantage", normalize, isinstance(normalize, bool), "True or False")
     if "seed" in values:
         seed = values["seed"]
-        require("seed", seed, seed is None or (is_integer(seed) and 0 <= seed <= MAX_SEED),
+        require("seed", seed, seed is None or is_seed(seed),
                 f"None or an integer in [0, {MAX_SEED}]")  # fmt: skip
     if "clip_range_vf" in values:
         clip_vf = values["clip_range_vf"]

@@ -6,6 +6,7 @@ weight is meant is a mistake, and none of these predicates accept one.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,16 @@ MAX_SEED = 2**31 - 2
 def is_integer(value: Any) -> bool:
     """Whether ``value`` is a Python or numpy integer (not a bool)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def is_seed(value: Any) -> bool:
+    """Whether ``value`` is a seed a run may use: an integer in [0, :data:`MAX_SEED`]."""
+    return is_integer(value) and 0 <= value <= MAX_SEED
+
+
+def is_list(value: Any) -> bool:
+    """Whether ``value`` is an iterable of items, not a str or bytes (whose items would be its characters)."""
+    return isinstance(value, Iterable) and not isinstance(value, (str, bytes))
 
 
 def is_bool(value: Any) -> bool:

@@ -9,7 +9,7 @@ builds one with keywords (the defaults are the paper's evaluation) and calls
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +23,7 @@ from compass_sb3.evaluation.methods import (
 )
 from compass_sb3.evaluation.play import RunSpec
 from compass_sb3.registration import PAPER_SETTING, check_env_kwargs
-from compass_sb3.validation import MAX_SEED, is_bool, is_integer
+from compass_sb3.validation import MAX_SEED, is_bool, is_integer, is_list
 
 # The paper's evaluation grid (Section V-B, Table I): K x M; its default setting is PAPER_SETTING's.
 PAPER_NODES = (100, 200, 400)
@@ -88,7 +88,7 @@ class EvaluationPlan:
     def __post_init__(self) -> None:
         for name in ("methods", "nodes", "agents"):  # a str or an int is no list of them (a str would be its letters)
             value = getattr(self, name)
-            if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+            if not is_list(value):
                 raise ValueError(f"{name} must be a list, got {value!r}")
             object.__setattr__(self, name, tuple(value))
         for name in ("models", "env_kwargs"):
@@ -99,9 +99,7 @@ class EvaluationPlan:
         for name in ("distinct_destinations", "std", "progress"):
             if not is_bool(getattr(self, name)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
-        if self.default_setting is not None and (
-            isinstance(self.default_setting, (str, bytes)) or not isinstance(self.default_setting, Iterable)
-        ):
+        if self.default_setting is not None and not is_list(self.default_setting):
             raise ValueError(f"default_setting must be None or (K, M), got {self.default_setting!r}")
         given = self.default_setting
         object.__setattr__(self, "default_setting", _default_setting(self.nodes, self.agents) if given is None
